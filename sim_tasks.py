@@ -1,12 +1,614 @@
-"""sim_tasks.py -- placeholder; the demo on-disk format section is final, the rest is being written."""
+"""sim_tasks.py -- a MuJoCo pick-and-place benchmark with compositional (OOD) splits.
+
+LIBERO and LIBERO-OOD in miniature, small enough to train and evaluate on a laptop CPU. A floating
+parallel-jaw gripper (0-70 mm opening, like the AgileX PIPER's) is driven in end-effector space over
+a tabletop with coloured objects, receptacles (plate, bowl, tray, basket) and a wooden shelf.
+
+Suites mirror the columns of the AC-VLA paper's Table 1 (section 4.1):
+    spatial, goal, object, long          in-distribution: the training tasks
+    spatial_ood, goal_ood                novel recombinations of sub-tasks seen in training
+As in LIBERO, a suite is one scene whose layout is fixed up to a few centimetres of per-episode
+jitter, and in training each object (or start location) goes to one target only. That is what lets
+a policy memorise holistic trajectories and key the target on the object it holds (paper Figure 1:
+train A->A and B->B, test A->B); the OOD suites measure exactly that failure.
+
+    python sim_tasks.py list                          # tasks by suite (--json for machines)
+    python sim_tasks.py render --task goal/0 --out scene.png     # both camera views, side by side
+    python sim_tasks.py demos --out data/demos --episodes 20     # scripted expert demos
+    python sim_tasks.py bench                          # env steps/s, expert success, demo cost
+
+Conventions (used everywhere in this project):
+    positions in metres in the world frame (table top at z = 0, +y away from the front camera),
+    angles in radians, roll-pitch-yaw (XYZ extrinsic); rpy = 0 is the gripper pointing down;
+    action (7,) = [dx, dy, dz, droll, dpitch, dyaw, grip]: a delta per control step (20 Hz), and
+    grip = GRIPPER_OPEN (-1) or GRIPPER_CLOSE (+1), LIBERO's polarity; values between are
+    thresholded at 0.
+"""
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import sys
+import time
 import zipfile
+import zlib
+import struct
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
+    os.environ["MUJOCO_GL"] = "egl"  # headless default; set MUJOCO_GL yourself to override
+import mujoco  # noqa: E402  (after MUJOCO_GL is chosen)
+import numpy as np  # noqa: E402
+
+# ----------------------------------------------------------------------------------------------
+# Constants
+# ----------------------------------------------------------------------------------------------
+GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0   # action[6] polarity, as in LIBERO
+MAX_OPENING = 0.07                        # m, finger opening fully open (PIPER: 0-70 mm)
+CONTROL_DT = 0.05                         # s per control step (20 Hz)
+PHYSICS_DT = 0.002                        # s per physics step; 25 of them per control step
+MAX_DPOS = 0.025                          # m per control step, actions are clipped to this
+MAX_DROT = 0.1                            # rad per control step
+WORKSPACE_LO = np.array([-0.22, -0.2, 0.005])   # m, the hand target is kept inside this box
+WORKSPACE_HI = np.array([0.22, 0.2, 0.3])
+HOME = np.array([0.0, -0.02, 0.12])       # m, end-effector start position (before jitter)
+EE_OFFSET = np.array([0.0, 0.0, -0.062])   # m, the end-effector point (between the fingertips) in the hand frame
+DEFAULT_IMAGE_SIZE = 64
+PHASES = ("approach", "grasp", "transport", "place", "retreat")  # expert phase ids 0..4
+
+# ----------------------------------------------------------------------------------------------
+# Objects, receptacles and scenes
+# ----------------------------------------------------------------------------------------------
+# Graspable objects: name -> (MJCF geom type, size, rgba). Half-sizes in metres; all are 4-4.4 cm
+# across the fingers so the 70 mm gripper closes on them with margin.
+OBJECT_SHAPES = {
+    "cube":     ("box", (0.021, 0.021, 0.021)),
+    "cylinder": ("cylinder", (0.02, 0.025)),
+    "block":    ("box", (0.019, 0.019, 0.032)),
+}
+COLOURS = {
+    "red": (0.85, 0.1, 0.1, 1), "blue": (0.1, 0.3, 0.95, 1), "green": (0.1, 0.7, 0.2, 1),
+    "yellow": (0.95, 0.85, 0.1, 1), "purple": (0.6, 0.2, 0.8, 1), "orange": (1.0, 0.5, 0.05, 1),
+}
+# Receptacles: name -> (phrase preposition, half extent in xy used by the success test, rgba)
+RECEPTACLES = {
+    "plate":  ("on", 0.045, (0.95, 0.95, 0.95, 1)),
+    "bowl":   ("in", 0.042, (0.95, 0.55, 0.45, 1)),
+    "tray":   ("in", 0.048, (0.25, 0.25, 0.3, 1)),
+    "basket": ("in", 0.052, (0.65, 0.45, 0.2, 1)),
+}
+SHELF_HALF = (0.045, 0.045, 0.02)   # the wooden shelf: a landmark objects can stand on
+
+
+@dataclass(frozen=True)
+class Item:
+    """One thing on the table. Objects are free bodies; receptacles and the shelf are static."""
+    name: str                 # body name in MJCF, e.g. "red_cube" or "cube_on_shelf"
+    kind: str                 # "object", "receptacle" or "shelf"
+    xy: tuple[float, float]   # nominal position (m); each episode adds jitter
+    shape: str = ""           # object shape key of OBJECT_SHAPES, or receptacle key
+    colour: str = ""          # object colour key of COLOURS
+    phrase: str = ""          # how instructions name it, e.g. "the red cube on the wooden shelf"
+
+
+def _obj(name, xy, colour, shape, phrase=None):
+    return Item(name, "object", xy, shape, colour, phrase or f"the {colour} {shape}")
+
+
+def _rec(name, xy):
+    return Item(name, "receptacle", xy, name, "", f"the {name}")
+
+
+# The scenes: one fixed layout per suite family, as in LIBERO. The front camera looks along +y.
+SCENES = {
+    # Three identical red cubes told apart only by where they stand (LIBERO-Spatial).
+    "spatial": (
+        Item("shelf", "shelf", (-0.1, 0.07), phrase="the wooden shelf"),
+        _obj("cube_on_shelf", (-0.1, 0.07), "red", "cube", "the red cube on the wooden shelf"),
+        _obj("cube_front", (-0.1, -0.06), "red", "cube", "the red cube in front of the wooden shelf"),
+        _obj("cube_between", (0.09, 0.0), "red", "cube", "the red cube between the plate and the bowl"),
+        _rec("plate", (0.09, 0.085)), _rec("bowl", (0.09, -0.085)),
+    ),
+    # Distinct objects in front, receptacles behind (LIBERO-Goal).
+    "goal": (
+        _obj("red_cube", (-0.11, -0.07), "red", "cube"),
+        _obj("blue_cylinder", (0.0, -0.07), "blue", "cylinder"),
+        _obj("green_block", (0.11, -0.07), "green", "block"),
+        _rec("plate", (-0.11, 0.07)), _rec("bowl", (0.0, 0.07)), _rec("tray", (0.11, 0.07)),
+    ),
+    # Several objects, one basket (LIBERO-Object).
+    "object": (
+        _obj("yellow_cube", (-0.11, -0.06), "yellow", "cube"),
+        _obj("purple_cylinder", (0.0, -0.07), "purple", "cylinder"),
+        _obj("orange_block", (0.11, -0.06), "orange", "block"),
+        _rec("basket", (0.0, 0.075)),
+    ),
+    # Two pick-and-places in one instruction (LIBERO-Long), basket to the side.
+    "long": (
+        _obj("yellow_cube", (-0.1, 0.06), "yellow", "cube"),
+        _obj("purple_cylinder", (-0.1, -0.06), "purple", "cylinder"),
+        _obj("orange_block", (0.02, -0.07), "orange", "block"),
+        _rec("basket", (0.1, 0.04)),
+    ),
+}
+OBJECT_JITTER = 0.015     # m, uniform +- per axis per episode (LIBERO's initial states move ~cm)
+RECEPTACLE_JITTER = 0.01  # m
+HAND_JITTER = 0.02        # m
+
+
+# ----------------------------------------------------------------------------------------------
+# Task table
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Task:
+    """A task: an instruction in LIBERO's phrasing, a scene, and the pick-and-places that solve it."""
+    suite: str                          # one of SUITES
+    index: int                          # position in its suite; the task id is f"{suite}/{index}"
+    scene: str                          # key of SCENES
+    instruction: str
+    steps: tuple[tuple[str, str], ...]  # (object body, receptacle body) per pick-and-place, in order
+
+    @property
+    def id(self) -> str:
+        return f"{self.suite}/{self.index}"
+
+    @property
+    def max_steps(self) -> int:
+        """Episode limit: about twice the expert's length, as LIBERO's limits are."""
+        return 160 * len(self.steps)
+
+
+def _items(scene: str) -> dict[str, Item]:
+    return {it.name: it for it in SCENES[scene]}
+
+
+def subtask_instructions(task: Task) -> list[str]:
+    """Ground-truth sub-instructions: ['pick up X', 'place X on Y', ...] (location qualifiers only
+    in the pick, where they say which object; the place names the object by colour and shape)."""
+    items, out = _items(task.scene), []
+    for obj, rec in task.steps:
+        o, r = items[obj], items[rec]
+        out += [f"pick up {o.phrase}",
+                f"place the {o.colour} {o.shape} {RECEPTACLES[r.shape][0]} {r.phrase}"]
+    return out
+
+
+def _pick_place(suite, i, scene, obj, rec, style):
+    items = _items(scene)
+    o, r = items[obj], items[rec]
+    prep = RECEPTACLES[r.shape][0]
+    text = (f"pick up {o.phrase} and place it {prep} {r.phrase}" if style == "pick"
+            else f"put {o.phrase} {prep} {r.phrase}")
+    return Task(suite, i, scene, text, ((obj, rec),))
+
+
+def _both(suite, i, scene, obj_a, obj_b, rec):
+    items = _items(scene)
+    r = items[rec]
+    text = f"put both {items[obj_a].phrase} and {items[obj_b].phrase} {RECEPTACLES[r.shape][0]} {r.phrase}"
+    return Task(suite, i, scene, text, ((obj_a, rec), (obj_b, rec)))
+
+
+def _suite(suite, scene, combos, style):
+    return tuple(_pick_place(suite, i, scene, o, r, style) for i, (o, r) in enumerate(combos))
+
+
+# In-distribution: each start location / object goes to exactly one receptacle.
+# OOD: the same sub-tasks recombined; no (pick, place) pair of an OOD task is ever trained.
+TASKS: dict[str, tuple[Task, ...]] = {
+    "spatial": _suite("spatial", "spatial", [("cube_on_shelf", "plate"), ("cube_front", "bowl"),
+                                             ("cube_between", "plate")], "pick"),
+    "goal": _suite("goal", "goal", [("red_cube", "bowl"), ("blue_cylinder", "tray"),
+                                    ("green_block", "plate")], "put"),
+    "object": _suite("object", "object", [("yellow_cube", "basket"), ("purple_cylinder", "basket"),
+                                          ("orange_block", "basket")], "pick"),
+    "long": (_both("long", 0, "long", "yellow_cube", "purple_cylinder", "basket"),
+             _both("long", 1, "long", "orange_block", "yellow_cube", "basket")),
+    "spatial_ood": _suite("spatial_ood", "spatial", [("cube_on_shelf", "bowl"), ("cube_front", "plate"),
+                                                     ("cube_between", "bowl")], "pick"),
+    "goal_ood": _suite("goal_ood", "goal", [("red_cube", "tray"), ("blue_cylinder", "plate"),
+                                            ("green_block", "bowl")], "put"),
+}
+SUITES = tuple(TASKS)
+TRAIN_SUITES = ("spatial", "goal", "object", "long")
+OOD_SUITES = ("spatial_ood", "goal_ood")
+
+
+def all_tasks(suites=SUITES) -> list[Task]:
+    return [t for s in suites for t in TASKS[s]]
+
+
+def get_task(task_id: str) -> Task:
+    """'goal/1' -> Task. Raises ValueError naming the valid choices."""
+    suite, _, idx = task_id.partition("/")
+    if suite not in TASKS:
+        raise ValueError(f"unknown suite {suite!r}; choose from {', '.join(SUITES)}")
+    n = len(TASKS[suite])
+    if not idx.isdigit() or int(idx) >= n:
+        raise ValueError(f"unknown task {task_id!r}; {suite} has tasks {suite}/0 .. {suite}/{n - 1}")
+    return TASKS[suite][int(idx)]
+
+
+def parse_suites(text: str) -> tuple[str, ...]:
+    """'spatial,goal' or 'all' or 'train' or 'ood' -> suite names, with a clear error."""
+    groups = {"all": SUITES, "train": TRAIN_SUITES, "ood": OOD_SUITES}
+    out = []
+    for name in filter(None, (s.strip() for s in text.split(","))):
+        if name in groups:
+            out += groups[name]
+        elif name in TASKS:
+            out.append(name)
+        else:
+            raise ValueError(f"unknown suite {name!r}; choose from {', '.join(SUITES)} "
+                             f"or all, train, ood")
+    return tuple(dict.fromkeys(out))
+
+
+# ----------------------------------------------------------------------------------------------
+# MJCF: the scene as inline XML
+# ----------------------------------------------------------------------------------------------
+# What makes grasps hold (each one matters): the hand is a free body with gravity compensation,
+# welded to a mocap target that moves in small increments over the physics sub-steps (fingers on a
+# mocap body itself have zero velocity, so friction never drags an object along); the two fingers
+# are coupled by a joint equality and driven by one position actuator with a force limit whose
+# closed target (0) lies past any object, so it keeps squeezing; condim 4, friction 1.5, elliptic
+# cones, impratio 10 and the implicitfast integrator keep the contact from creeping.
+FLOOR_TOP = {"plate": 0.008, "bowl": 0.006, "tray": 0.006, "basket": 0.006}  # m, where objects rest
+SHELF_TOP = 2 * SHELF_HALF[2]
+FINGER_TRAVEL = MAX_OPENING / 2           # m per finger
+
+
+def _receptacle_xml(item: Item) -> str:
+    kind, (x, y), rgba = item.shape, item.xy, " ".join(map(str, RECEPTACLES[item.shape][2]))
+    floor = FLOOR_TOP[kind]
+    if kind == "plate":
+        geoms = [f'<geom type="cylinder" size="0.045 {floor / 2}" pos="0 0 {floor / 2}" rgba="{rgba}"/>']
+    elif kind == "bowl":  # a disc and a ring of 10 wall segments
+        geoms = [f'<geom type="cylinder" size="0.045 {floor / 2}" pos="0 0 {floor / 2}" rgba="{rgba}"/>']
+        for k in range(10):
+            a = 2 * np.pi * k / 10
+            geoms.append(f'<geom type="box" size="0.004 0.0145 0.012" pos="{0.047 * np.cos(a):.4f} '
+                         f'{0.047 * np.sin(a):.4f} 0.012" euler="0 0 {a:.4f}" rgba="{rgba}"/>')
+    else:                 # tray and basket: a floor and four low walls
+        h, wall = RECEPTACLES[kind][1] + 0.006, 0.012 if kind == "tray" else 0.016
+        geoms = [f'<geom type="box" size="{h} {h} {floor / 2}" pos="0 0 {floor / 2}" rgba="{rgba}"/>']
+        for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            size = f"0.003 {h} {wall}" if sx else f"{h} 0.003 {wall}"
+            geoms.append(f'<geom type="box" size="{size}" pos="{sx * h} {sy * h} {wall}" rgba="{rgba}"/>')
+    return f'<body name="{item.name}" pos="{x} {y} 0">{"".join(geoms)}</body>'
+
+
+def _object_xml(item: Item) -> str:
+    gtype, size = OBJECT_SHAPES[item.shape]
+    rgba = " ".join(map(str, COLOURS[item.colour]))
+    return (f'<body name="{item.name}" pos="{item.xy[0]} {item.xy[1]} 0.1"><freejoint/>'
+            f'<geom type="{gtype}" size="{" ".join(map(str, size))}" rgba="{rgba}" mass="0.05" '
+            f'condim="4" friction="1.5 0.02 0.002"/></body>')
+
+
+def scene_xml(scene: str, image_size: int = DEFAULT_IMAGE_SIZE) -> str:
+    """The MJCF of one scene. The offscreen buffer is the image size, with no multisampling and
+    no shadows: rendering at 64x64 then costs well under a millisecond per camera."""
+    items = SCENES[scene]
+    bodies = []
+    for it in items:
+        if it.kind == "object":
+            bodies.append(_object_xml(it))
+        elif it.kind == "receptacle":
+            bodies.append(_receptacle_xml(it))
+        else:
+            hx, hy, hz = SHELF_HALF
+            bodies.append(f'<body name="{it.name}" pos="{it.xy[0]} {it.xy[1]} 0"><geom type="box" '
+                          f'size="{hx} {hy} {hz}" pos="0 0 {hz}" rgba="0.55 0.35 0.18 1"/></body>')
+    hx, hy, hz = HOME - EE_OFFSET
+    f = FINGER_TRAVEL
+    return f"""
+<mujoco model="acvla_{scene}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual>
+    <global offwidth="{image_size}" offheight="{image_size}"/>
+    <quality shadowsize="0" offsamples="0"/>
+    <map znear="0.01"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
+  </visual>
+  <default>
+    <geom solref="0.004 1"/>
+  </default>
+  <worldbody>
+    <light pos="0 -0.3 1.0" dir="0 0.3 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
+    <geom name="table" type="box" size="0.25 0.21 0.02" pos="0 0 -0.02" rgba="0.72 0.72 0.68 1"/>
+    <camera name="third" pos="0 -0.2 0.5" xyaxes="1 0 0 0 0.883 0.470" fovy="39"/>
+    {"".join(bodies)}
+    <body name="target" mocap="true" pos="{hx} {hy} {hz}"/>
+    <body name="hand" pos="{hx} {hy} {hz}" gravcomp="1">
+      <freejoint name="hand"/>
+      <geom name="palm" type="box" size="0.045 0.016 0.012" rgba="0.15 0.15 0.17 1" mass="0.4"/>
+      <camera name="wrist" pos="0 -0.026 -0.016" xyaxes="1 0 0 0 0.97 0.24" fovy="75"/>
+      <site name="ee" pos="0 0 -0.062" size="0.004" group="5"/>
+      <body name="finger_l" pos="0 0 -0.045" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="1 0 0" range="0 {f}" damping="2"/>
+        <geom name="finger_l" type="box" size="0.006 0.012 0.025" pos="0.006 0 0" mass="0.02"
+              rgba="0.8 0.8 0.82 1" condim="4" friction="1.5 0.02 0.002"/>
+      </body>
+      <body name="finger_r" pos="0 0 -0.045" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="-1 0 0" range="0 {f}" damping="2"/>
+        <geom name="finger_r" type="box" size="0.006 0.012 0.025" pos="-0.006 0 0" mass="0.02"
+              rgba="0.8 0.8 0.82 1" condim="4" friction="1.5 0.02 0.002"/>
+      </body>
+    </body>
+  </worldbody>
+  <equality>
+    <weld body1="target" body2="hand" solref="0.01 1"/>
+    <joint joint1="finger_r" joint2="finger_l" polycoef="0 1 0 0 0"/>
+  </equality>
+  <actuator>
+    <position name="fingers" joint="finger_l" kp="400" ctrlrange="0 {f}" forcerange="-25 25"/>
+  </actuator>
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Environment
+# ----------------------------------------------------------------------------------------------
+def rpy_to_mat(rpy: np.ndarray) -> np.ndarray:
+    """Roll-pitch-yaw (XYZ extrinsic, rad) -> rotation matrix R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    (cr, cp, cy), (sr, sp, sy) = np.cos(rpy), np.sin(rpy)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def mat_to_rpy(R: np.ndarray) -> np.ndarray:
+    """Inverse of rpy_to_mat (pitch in [-pi/2, pi/2])."""
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), -np.arcsin(np.clip(R[2, 0], -1, 1)),
+                     np.arctan2(R[1, 0], R[0, 0])])
+
+
+def observation_spec(image_size: int = DEFAULT_IMAGE_SIZE) -> dict:
+    """The observation contract: key -> (dtype, shape)."""
+    S = image_size
+    return {"third": (np.uint8, (S, S, 3)),    # third-person RGB, front camera over the table
+            "wrist": (np.uint8, (S, S, 3)),    # wrist-camera RGB, looking down between the fingers
+            "ee_pose": (np.float32, (6,)),     # end-effector xyz (m) + rpy (rad), world frame
+            "gripper": (np.float32, ())}       # finger opening (m): 0 closed .. 0.07 open
+
+
+class TaskEnv:
+    """One task's scene: reset(seed) -> obs, step(action) -> (obs, success, done), success()."""
+
+    def __init__(self, task: Task | str, image_size: int = DEFAULT_IMAGE_SIZE):
+        self.task = get_task(task) if isinstance(task, str) else task
+        if not isinstance(image_size, int) or not 16 <= image_size <= 512:
+            raise ValueError(f"image size must be an integer in 16..512, got {image_size!r}")
+        self.image_size = image_size
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.task.scene, image_size))
+        self.data = mujoco.MjData(self.model)
+        self.renderer = mujoco.Renderer(self.model, image_size, image_size)
+        self.items = _items(self.task.scene)
+        m = self.model
+        self._ee = m.site("ee").id
+        self._hand = m.body("hand").id
+        self._hand_q = m.joint("hand").qposadr[0]
+        self._fingers = [m.joint(n).qposadr[0] for n in ("finger_l", "finger_r")]
+        self._finger_geoms = {m.geom("finger_l").id, m.geom("finger_r").id}
+        self._nominal = {n: m.body(n).pos.copy() for n, it in self.items.items() if it.kind != "object"}
+        self._obj_q = {n: m.joint(m.body(n).jntadr[0]).qposadr[0]
+                       for n, it in self.items.items() if it.kind == "object"}
+        self._obj_geom = {n: m.body(n).geomadr[0] for n in self._obj_q}
+        self.max_steps = self.task.max_steps
+        self.steps = 0
+        self._target_pos = HOME.copy()
+        self._target_rpy = np.zeros(3)
+
+    # -- reset ------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> dict:
+        """Lay out the scene with this seed's jitter (same seed, same episode) and return obs."""
+        rng = np.random.default_rng(seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        for name, pos in self._nominal.items():           # static things: move the body itself
+            m.body(name).pos[:2] = pos[:2] + rng.uniform(-RECEPTACLE_JITTER, RECEPTACLE_JITTER, 2)
+        shelf = m.body("shelf").pos if "shelf" in self._nominal else None
+        for name, adr in self._obj_q.items():
+            it = self.items[name]
+            xy = np.array(it.xy) + rng.uniform(-OBJECT_JITTER, OBJECT_JITTER, 2)
+            z = self.half_height(name)
+            if shelf is not None and np.abs(np.array(it.xy) - self._nominal["shelf"][:2]).max() < 1e-6:
+                xy = shelf[:2] + rng.uniform(-0.008, 0.008, 2)   # stays on the shelf top
+                z += SHELF_TOP
+            yaw = rng.uniform(-0.2, 0.2)
+            d.qpos[adr:adr + 7] = [*xy, z + 0.001, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        self._target_pos = HOME + rng.uniform(-HAND_JITTER, HAND_JITTER, 3)   # ee target
+        self._target_rpy = np.zeros(3)
+        d.mocap_pos[0] = self._target_pos - EE_OFFSET
+        d.qpos[self._hand_q:self._hand_q + 3] = d.mocap_pos[0]
+        for q in self._fingers:
+            d.qpos[q] = FINGER_TRAVEL
+        d.ctrl[0] = FINGER_TRAVEL
+        mujoco.mj_forward(m, d)
+        mujoco.mj_step(m, d, nstep=25)                     # let objects settle onto the table
+        self.steps = 0
+        return self.observe()
+
+    # -- step -------------------------------------------------------------------------------------
+    def step(self, action) -> tuple[dict, bool, bool]:
+        """Apply one 7-D action (clipped to MAX_DPOS / MAX_DROT) over 25 physics steps."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 7 finite numbers [dx dy dz droll dpitch dyaw grip], got {action!r}")
+        m, d = self.model, self.data
+        self._target_pos = np.clip(self._target_pos + np.clip(a[:3], -MAX_DPOS, MAX_DPOS), WORKSPACE_LO, WORKSPACE_HI)
+        self._target_rpy = self._target_rpy + np.clip(a[3:6], -MAX_DROT, MAX_DROT)
+        R = rpy_to_mat(self._target_rpy)
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, R.reshape(-1))
+        d.mocap_quat[0] = quat
+        hand_start, hand_end = d.mocap_pos[0].copy(), self._target_pos - R @ EE_OFFSET  # ee -> hand
+        d.ctrl[0] = 0.0 if a[6] > 0 else FINGER_TRAVEL     # closed target lies past any object
+        n_sub = round(CONTROL_DT / PHYSICS_DT)
+        for k in range(1, 6):                              # move the weld target in 5 increments
+            d.mocap_pos[0] = hand_start + (hand_end - hand_start) * k / 5
+            mujoco.mj_step(m, d, nstep=n_sub // 5)
+        self.steps += 1
+        success = self.success()
+        return self.observe(), success, success or self.steps >= self.max_steps
+
+    # -- observe ----------------------------------------------------------------------------------
+    def render(self, camera: str) -> np.ndarray:
+        self.renderer.update_scene(self.data, camera=camera)
+        return self.renderer.render()                      # (S, S, 3) uint8, a fresh array
+
+    def observe(self) -> dict:
+        """The observation dict; see observation_spec()."""
+        d = self.data
+        pose = np.concatenate([d.site_xpos[self._ee], mat_to_rpy(d.xmat[self._hand].reshape(3, 3))])
+        return {"third": self.render("third"), "wrist": self.render("wrist"),
+                "ee_pose": pose.astype(np.float32),
+                "gripper": np.float32(sum(d.qpos[q] for q in self._fingers))}
+
+    # -- task state -------------------------------------------------------------------------------
+    def half_height(self, obj: str) -> float:
+        gtype, size = OBJECT_SHAPES[self.items[obj].shape]
+        return size[2] if gtype == "box" else size[1]
+
+    def object_pos(self, name: str) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def receptacle_pos(self, name: str) -> np.ndarray:
+        return self.model.body(name).pos.copy()
+
+    def touching_fingers(self, obj: str) -> bool:
+        g = self._obj_geom[obj]
+        for c in self.data.contact[:self.data.ncon]:
+            if (c.geom1 == g and c.geom2 in self._finger_geoms) or (c.geom2 == g and c.geom1 in self._finger_geoms):
+                return True
+        return False
+
+    def in_receptacle(self, obj: str, rec: str) -> bool:
+        """The object rests in/on the receptacle and the gripper has let go of it."""
+        p, r = self.object_pos(obj), self.receptacle_pos(rec)
+        kind = self.items[rec].shape
+        half = RECEPTACLES[kind][1]
+        dxy = p[:2] - r[:2]
+        inside = np.hypot(*dxy) < half if kind in ("plate", "bowl") else np.abs(dxy).max() < half
+        low = p[2] < FLOOR_TOP[kind] + self.half_height(obj) + 0.015
+        return bool(inside and low and not self.touching_fingers(obj))
+
+    def success(self) -> bool:
+        return all(self.in_receptacle(o, r) for o, r in self.task.steps)
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warnings raised so far (name -> count); empty when the physics is healthy."""
+        return {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(self.data.warning) if w.number}
+
+    def close(self):
+        self.renderer.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Scripted expert
+# ----------------------------------------------------------------------------------------------
+# Per pick-and-place k of a task: approach (above the object, descend), grasp (close, hold still
+# while the fingers close), transport (lift, over the receptacle, descend), place (open, hold
+# still), retreat (lift). Ground-truth sub-task ids: pick k = 2k covers approach + grasp, place
+# k = 2k+1 covers transport + place; a retreat belongs to the next pick, the last one to the last
+# place. Every episode varies speed, carry height, waypoint offsets and hold times.
+class ScriptedExpert:
+    """Privileged expert: reads true object poses from the simulator. act() -> action (7,)."""
+
+    def __init__(self, env: TaskEnv, rng: np.random.Generator):
+        self.env, self.rng = env, rng
+        self.speed = MAX_DPOS * rng.uniform(0.6, 0.8)        # m per step, cruise
+        self.carry_z = rng.uniform(0.10, 0.13)
+        self.plan = self._make_plan()
+        self.i = 0                                             # index into plan
+        self.hold = 0
+        self.grip = GRIPPER_OPEN
+        self.phase, self.subtask = 0, 0
+
+    def _make_plan(self):
+        """A list of (kind, phase, subtask, payload) legs: ('move', goal-fn) or ('hold', n, grip)."""
+        env, rng, legs = self.env, self.rng, []
+        n = len(env.task.steps)
+        for k, (obj, rec) in enumerate(env.task.steps):
+            off = rng.uniform(-0.003, 0.003, 2)
+            dz = rng.uniform(-0.003, 0.003)
+            grasp = lambda obj=obj, off=off, dz=dz: env.object_pos(obj) + np.array([*off, dz])
+            above = lambda obj=obj, off=off: np.array([*(env.object_pos(obj)[:2] + off), self.carry_z])
+            release_z = FLOOR_TOP[env.items[rec].shape] + env.half_height(obj) + rng.uniform(0.012, 0.02)
+            roff = rng.uniform(-0.006, 0.006, 2)
+            if sum(r == rec for _, r in env.task.steps) > 1:   # two objects, one receptacle: side by side
+                roff[0] += 0.024 * (1 if k else -1)
+            over = lambda rec=rec, roff=roff: np.array([*(env.receptacle_pos(rec)[:2] + roff), self.carry_z])
+            drop = lambda rec=rec, roff=roff, z=release_z: np.array([*(env.receptacle_pos(rec)[:2] + roff), z])
+            up = lambda: np.array([*env._target_pos[:2], self.carry_z])
+            last = k == n - 1
+            legs += [("move", 0, 2 * k, above), ("move", 0, 2 * k, grasp),
+                     ("hold", 1, 2 * k, (int(rng.integers(6, 9)), GRIPPER_CLOSE)),
+                     ("move", 2, 2 * k + 1, up), ("move", 2, 2 * k + 1, over), ("move", 2, 2 * k + 1, drop),
+                     ("hold", 3, 2 * k + 1, (int(rng.integers(5, 8)), GRIPPER_OPEN)),
+                     ("move", 4, 2 * k + 1 if last else 2 * k + 2, up)]
+        return legs
+
+    @property
+    def done(self) -> bool:
+        return self.i >= len(self.plan)
+
+    def act(self) -> np.ndarray:
+        """Next action; sets self.phase / self.subtask to what this action serves."""
+        action = np.zeros(7)
+        while not self.done:
+            kind, self.phase, self.subtask, payload = self.plan[self.i]
+            if kind == "hold":
+                n, self.grip = payload
+                if self.hold < n:
+                    self.hold += 1
+                    break
+                self.hold, self.i = 0, self.i + 1
+                continue
+            err = payload() - self.env._target_pos
+            dist = np.linalg.norm(err)
+            if dist < 1e-3:                                  # reached: next leg
+                self.i += 1
+                if self.i < len(self.plan) and self.plan[self.i][0] == "move" and self.plan[self.i][3] is payload:
+                    break
+                continue
+            step = min(dist, max(0.004, min(self.speed, 0.35 * dist)))   # slow down near goals
+            action[:3] = err / dist * step
+            break
+        action[6] = self.grip
+        return action
+
+
+def run_expert(env: TaskEnv, seed: int, record: bool = True) -> dict:
+    """One expert episode. Returns the episode dict of the demo format (see save_demo)."""
+    obs = env.reset(seed)
+    expert = ScriptedExpert(env, np.random.default_rng([seed, 1]))
+    keys = ("third", "wrist", "ee_pose", "gripper")
+    frames = {k: [] for k in (*keys, "actions", "phase", "subtask")}
+    success = False
+    while not expert.done and env.steps < env.max_steps:
+        action = expert.act()
+        if expert.done:
+            break
+        if record:
+            for k in keys:
+                frames[k].append(obs[k])
+        frames["actions"].append(action.astype(np.float32))
+        frames["phase"].append(expert.phase)
+        frames["subtask"].append(expert.subtask)
+        obs, success, _ = env.step(action)
+    success = env.success()
+    ep = {k: np.asarray(v) for k, v in frames.items()}
+    ep["meta"] = {"instruction": env.task.instruction, "task": env.task.id, "suite": env.task.suite,
+                  "seed": int(seed), "image_size": env.image_size,
+                  "subtasks": subtask_instructions(env.task), "phases": list(PHASES),
+                  "success": bool(success)}
+    return ep
+
 
 # ----------------------------------------------------------------------------------------------
 # Demo files: one compressed .npz per episode plus index.json in the folder
@@ -22,8 +624,6 @@ import numpy as np
 #   subtask   int8    (T,)          index of the ground-truth sub-task the step serves
 #   meta      str     ()            JSON: instruction, task, suite, seed, image_size,
 #                                   subtasks (list[str]), phases (list[str]), success (bool)
-PHASES = ("approach", "grasp", "transport", "place", "retreat")
-GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
 DEMO_KEYS = {"third": np.uint8, "wrist": np.uint8, "ee_pose": np.float32, "gripper": np.float32,
              "actions": np.float32, "phase": np.int8, "subtask": np.int8}
 
@@ -87,3 +687,157 @@ def load_demo_dir(folder: str | Path) -> list[dict]:
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise DemoFileError(f"{index}: corrupted index ({e})") from None
     return [load_demo(folder / e["file"]) for e in entries]
+
+
+def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, image_size: int = DEFAULT_IMAGE_SIZE,
+                   seed: int = 0, log=print) -> list[dict]:
+    """Expert demos for every task of the suites into `out` (skipping files already there, so an
+    interrupted run resumes). Episode seeds are seed*100003 + task offset + i: deterministic.
+    A failed expert episode is not saved; it is counted and the next seed is tried."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = all_tasks(suites)
+    entries, failed, t0, done_n = [], 0, time.time(), 0
+    total = len(tasks) * episodes
+    for ti, task in enumerate(tasks):
+        env = None
+        s, kept = seed * 100003 + ti * 1000, 0
+        while kept < episodes:
+            name = f"{task.suite}_{task.index}_{s:07d}.npz"
+            path = out / name
+            if path.exists():
+                ep = load_demo(path)
+            else:
+                env = env or TaskEnv(task, image_size)
+                ep = run_expert(env, s)
+                if not ep["meta"]["success"]:
+                    failed, s = failed + 1, s + 1
+                    if failed > total // 10 + 5:
+                        raise RuntimeError(f"the expert failed {failed} episodes; the scene is broken")
+                    continue
+                save_demo(path, ep)
+            if ep["meta"]["image_size"] != image_size:
+                raise DemoFileError(f"{path}: made at {ep['meta']['image_size']} px, asked for "
+                                    f"{image_size}; use another --out folder")
+            entries.append({"file": name, "task": task.id, "suite": task.suite, "seed": s,
+                            "instruction": task.instruction, "steps": int(len(ep["actions"])),
+                            "success": True})
+            kept, s, done_n = kept + 1, s + 1, done_n + 1
+            if done_n % 10 == 0 or done_n == total:
+                rate = done_n / (time.time() - t0)
+                log(f"demos {done_n}/{total}  {rate:.1f} ep/s  ETA {(total - done_n) / rate:.0f}s")
+        if env is not None:
+            env.close()
+    write_index(out, entries)
+    if failed:
+        log(f"expert failures skipped: {failed}")
+    return entries
+
+
+# ----------------------------------------------------------------------------------------------
+# Pictures and benchmark
+# ----------------------------------------------------------------------------------------------
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    """An (H, W, 3) uint8 image as PNG, with the standard library only."""
+    h, w, _ = image.shape
+    raw = b"".join(b"\x00" + image[y].tobytes() for y in range(h))
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def render_task(task_id: str, out: str | Path, image_size: int = 128, seed: int = 0) -> None:
+    """Third-person and wrist views at the start of an episode and mid-transport, as one PNG."""
+    env = TaskEnv(task_id, image_size)
+    ep = run_expert(env, seed)
+    t = int(np.argmax(ep["phase"] == PHASES.index("transport"))) + 8
+    cols = [np.concatenate([ep["third"][i], ep["wrist"][i]], 0) for i in (0, min(t, len(ep["third"]) - 1))]
+    write_png(out, np.concatenate(cols, 1))
+    env.close()
+
+
+def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITES, log=print) -> dict:
+    """Env steps/s with both cameras (random actions), and expert success / time per episode."""
+    env = TaskEnv(all_tasks(suites)[0], image_size)
+    env.reset(0)
+    rng = np.random.default_rng(0)
+    n = 1000
+    t0 = time.perf_counter()
+    for i in range(n):
+        a = np.concatenate([rng.uniform(-MAX_DPOS, MAX_DPOS, 3), np.zeros(3), [rng.choice([-1, 1])]])
+        env.step(a)
+        if env.steps >= env.max_steps:
+            env.reset(i)
+    steps_per_s = n / (time.perf_counter() - t0)
+    log(f"env: {steps_per_s:.0f} steps/s")
+    result = {"env_steps_per_s": steps_per_s, "image_size": image_size, "tasks": {}}
+    for task in all_tasks(suites):
+        env = TaskEnv(task, image_size)
+        t0, ok, steps = time.perf_counter(), 0, 0
+        for s in range(episodes):
+            ep = run_expert(env, 10_000 + s)
+            ok += ep["meta"]["success"]
+            steps += len(ep["actions"])
+        dt = (time.perf_counter() - t0) / episodes
+        result["tasks"][task.id] = {"success": ok / episodes, "mean_steps": steps / episodes, "s_per_episode": dt}
+        log(f"{task.id:14s} expert success {ok}/{episodes}  {steps / episodes:5.1f} steps  {dt * 1000:.0f} ms/episode")
+        env.close()
+    return result
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("list", help="tasks by suite")
+    s.add_argument("--json", action="store_true")
+    s = sub.add_parser("demos", help="generate scripted expert demos")
+    s.add_argument("--out", required=True)
+    s.add_argument("--suites", default="train", help="comma list, or all / train / ood")
+    s.add_argument("--episodes", type=int, default=20, help="per task")
+    s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
+    s.add_argument("--seed", type=int, default=0)
+    s = sub.add_parser("render", help="save both camera views of a task as PNG")
+    s.add_argument("--task", default="goal/0")
+    s.add_argument("--out", default="scene.png")
+    s.add_argument("--size", type=int, default=128)
+    s.add_argument("--seed", type=int, default=0)
+    s = sub.add_parser("bench", help="env steps/s and expert success")
+    s.add_argument("--episodes", type=int, default=50, help="expert episodes per task")
+    s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE)
+    s.add_argument("--suites", default="all")
+    s.add_argument("--json", help="also write the figures here")
+    args = p.parse_args(argv)
+    try:
+        if args.cmd == "list":
+            if args.json:
+                print(json.dumps({s: [{"id": t.id, "instruction": t.instruction, "scene": t.scene,
+                                       "subtasks": subtask_instructions(t), "max_steps": t.max_steps}
+                                      for t in TASKS[s]] for s in SUITES}, indent=1))
+            else:
+                for s in SUITES:
+                    print(f"{s}  ({'in-distribution' if s in TRAIN_SUITES else 'OOD'}, scene {TASKS[s][0].scene})")
+                    for t in TASKS[s]:
+                        print(f"  {t.id:14s} {t.instruction}")
+        elif args.cmd == "demos":
+            generate_demos(args.out, parse_suites(args.suites), args.episodes, args.size, args.seed)
+            print(f"wrote {args.out}/index.json")
+        elif args.cmd == "render":
+            render_task(args.task, args.out, args.size, args.seed)
+            print(f"wrote {args.out}")
+        elif args.cmd == "bench":
+            res = bench(args.episodes, args.size, parse_suites(args.suites))
+            if args.json:
+                Path(args.json).write_text(json.dumps(res, indent=1))
+    except (ValueError, DemoFileError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
