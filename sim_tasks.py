@@ -540,8 +540,8 @@ class ScriptedExpert:
             above = lambda obj=obj, off=off: np.array([*(env.object_pos(obj)[:2] + off), self.carry_z])
             release_z = FLOOR_TOP[env.items[rec].shape] + env.half_height(obj) + rng.uniform(0.012, 0.02)
             roff = rng.uniform(-0.006, 0.006, 2)
-            if sum(r == rec for _, r in env.task.steps) > 1:   # two objects, one receptacle: side by side
-                roff[0] += 0.024 * (1 if k else -1)
+            if sum(r == rec for _, r in env.task.steps) > 1:   # two objects, one receptacle: side by
+                roff[1] += 0.025 * (1 if k else -1)               # side along y, clear of the fingers
             over = lambda rec=rec, roff=roff: np.array([*(env.receptacle_pos(rec)[:2] + roff), self.carry_z])
             drop = lambda rec=rec, roff=roff, z=release_z: np.array([*(env.receptacle_pos(rec)[:2] + roff), z])
             up = lambda: np.array([*env._target_pos[:2], self.carry_z])
