@@ -1,0 +1,1741 @@
+"""Tests of the AC-VLA reference implementation: simulator, data, model, training, PIPER shim.
+
+    python -m pytest -q test_acvla.py               # the whole suite, a few minutes on 2 CPU cores
+    python -m pytest -q test_acvla.py -k piper      # one part: sim / data / model / train / piper
+"""
+import contextlib
+import doctest
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+import types
+import warnings
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import acvla
+import piper
+import sim_tasks
+from acvla import (PAD_ID, UNK_ID, PolicyConfig, Tokenizer, VLAPolicy, attend, bench_model,
+                   random_model_batch, sample_tau)
+
+
+# ==============================================================================================
+# sim_tasks: the benchmark (task table, expert, observations, demo files)
+# ==============================================================================================
+def _sim_components(task):
+    """(pick sub-instruction, (scene, receptacle)) per pick-and-place of a task."""
+    subs = sim_tasks.subtask_instructions(task)
+    return [(subs[2 * k], (task.scene, rec)) for k, (_, rec) in enumerate(task.steps)]
+
+
+def test_sim_ood_tasks_recombine_seen_subtasks_only():
+    train = [c for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES) for c in _sim_components(t)]
+    picks, places = {p for p, _ in train}, {r for _, r in train}
+    for task in sim_tasks.all_tasks(sim_tasks.OOD_SUITES):
+        for pick, place in _sim_components(task):
+            assert pick in picks, f"{task.id}: pick '{pick}' is never trained"
+            assert place in places, f"{task.id}: place target {place} is never trained"
+            assert (pick, place) not in train, f"{task.id}: combination seen in training"
+    # and as in LIBERO, every trained pick goes to exactly one receptacle within a suite
+    for suite in ("spatial", "goal", "object"):
+        targets = {}
+        for t in sim_tasks.TASKS[suite]:
+            for pick, place in _sim_components(t):
+                targets.setdefault(pick, set()).add(place)
+        assert all(len(v) == 1 for v in targets.values())
+
+
+def test_sim_observation_contract():
+    env = sim_tasks.TaskEnv("goal/0", image_size=32)
+    obs = env.reset(0)
+    for key, (dtype, shape) in sim_tasks.observation_spec(32).items():
+        assert obs[key].dtype == dtype and obs[key].shape == shape, key
+    assert 0.0 <= obs["gripper"] <= sim_tasks.MAX_OPENING + 1e-3
+    assert obs["third"].std() > 10 and obs["wrist"].std() > 10     # a real picture, not black
+    obs2, success, done = env.step(np.zeros(7))
+    assert not success and not done
+    with pytest.raises(ValueError, match="7 finite"):
+        env.step([0.0] * 6)
+
+
+def test_sim_same_seed_same_episode():
+    a = sim_tasks.run_expert(sim_tasks.TaskEnv("spatial/1", 32), seed=3)
+    b = sim_tasks.run_expert(sim_tasks.TaskEnv("spatial/1", 32), seed=3)
+    assert np.array_equal(a["third"][:5], b["third"][:5]) and np.array_equal(a["wrist"][:5], b["wrist"][:5])
+    assert np.array_equal(a["actions"], b["actions"])
+    c = sim_tasks.run_expert(sim_tasks.TaskEnv("spatial/1", 32), seed=4)
+    assert not np.array_equal(a["third"][0], c["third"][0])
+
+
+@pytest.mark.parametrize("suite", sim_tasks.SUITES)
+def test_sim_expert_solves_every_suite(suite):
+    for task in sim_tasks.TASKS[suite]:
+        env = sim_tasks.TaskEnv(task, 32)
+        ep = sim_tasks.run_expert(env, seed=7)
+        assert ep["meta"]["success"], task.id
+        assert not env.warnings(), env.warnings()
+        # ground truth: phases in order, 2 sub-tasks per pick-and-place, gripper polarity
+        assert ep["subtask"][0] == 0 and ep["subtask"][-1] == 2 * len(task.steps) - 1
+        assert np.all(np.diff(ep["subtask"]) >= 0)
+        closed = ep["actions"][:, 6] == sim_tasks.GRIPPER_CLOSE
+        grasp = ep["phase"] == sim_tasks.PHASES.index("grasp")
+        assert closed[grasp].all() and not closed[ep["phase"] == sim_tasks.PHASES.index("approach")].any()
+
+
+def test_sim_random_actions_raise_no_mujoco_warning():
+    rng = np.random.default_rng(0)
+    for scene_task in ("spatial/0", "goal/0", "object/0", "long/0"):
+        env = sim_tasks.TaskEnv(scene_task, 16)
+        env.reset(1)
+        for _ in range(150):
+            a = np.concatenate([rng.uniform(-1, 1, 3) * sim_tasks.MAX_DPOS,
+                                rng.uniform(-1, 1, 3) * sim_tasks.MAX_DROT, [rng.choice([-1.0, 1.0])]])
+            env.step(a)
+        assert not env.warnings(), (scene_task, env.warnings())
+        assert np.all(np.isfinite(env.data.qpos))
+
+
+def test_sim_grasp_holds_during_transport():
+    env = sim_tasks.TaskEnv("goal/2", 16)           # the tall block, the hardest to hold
+    ep = sim_tasks.run_expert(env, seed=11)
+    transport = ep["phase"] == sim_tasks.PHASES.index("transport")
+    opening = ep["gripper"][transport]
+    assert opening.min() > 0.03                      # fingers stay on the 38 mm block, never close through
+
+
+def test_sim_demo_round_trip_and_bad_files(tmp_path):
+    entries = sim_tasks.generate_demos(tmp_path, ("object",), episodes=1, image_size=16, log=lambda *_: None)
+    assert len(entries) == 3
+    eps = sim_tasks.load_demo_dir(tmp_path)
+    ref = sim_tasks.run_expert(sim_tasks.TaskEnv("object/0", 16), entries[0]["seed"])
+    for key in sim_tasks.DEMO_KEYS:
+        assert np.array_equal(eps[0][key], ref[key].astype(sim_tasks.DEMO_KEYS[key])), key
+    assert eps[0]["meta"]["subtasks"] == ["pick up the yellow cube", "place the yellow cube in the basket"]
+    # truncated file
+    path = tmp_path / entries[1]["file"]
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(sim_tasks.DemoFileError, match="corrupted or truncated"):
+        sim_tasks.load_demo(path)
+    with pytest.raises(sim_tasks.DemoFileError, match="no index.json"):
+        sim_tasks.load_demo_dir(tmp_path / "nowhere")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(sim_tasks.DemoFileError, match="junk.npz"):
+        sim_tasks.load_demo(tmp_path / "junk.npz")
+
+
+def test_sim_bad_names_and_sizes_give_clear_errors():
+    with pytest.raises(ValueError, match="choose from spatial, goal"):
+        sim_tasks.get_task("kitchen/0")
+    with pytest.raises(ValueError, match=r"goal/0 \.\. goal/2"):
+        sim_tasks.get_task("goal/9")
+    with pytest.raises(ValueError, match="image size"):
+        sim_tasks.TaskEnv("goal/0", image_size=3)
+    with pytest.raises(ValueError, match="unknown suite 'nope'"):
+        sim_tasks.parse_suites("goal,nope")
+    r = subprocess.run([sys.executable, "sim_tasks.py", "render", "--task", "goal/7"], capture_output=True, text=True)
+    assert r.returncode == 2 and "error: unknown task" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sim_cli_list_json():
+    r = subprocess.run([sys.executable, "sim_tasks.py", "list", "--json"], capture_output=True, text=True, check=True)
+    table = json.loads(r.stdout)
+    assert set(table) == set(sim_tasks.SUITES)
+    assert table["long"][0]["subtasks"][2].startswith("pick up")
+
+
+# ==============================================================================================
+# acvla data: decomposer, aligner, datasets, mixed sampler
+# ==============================================================================================
+_DATA_ROOT = Path(__file__).resolve().parent
+
+
+# ---- synthetic trajectories --------------------------------------------------------------------
+
+def _data_piecewise_demo(moving, closed_cmd, T=60, v=0.01, image_size=4):
+    """A demo moving v m/step along x on the steps in `moving`, still elsewhere; gripper command
+    +1 on the steps in closed_cmd, -1 elsewhere. speed[t] = v exactly where t is moving."""
+    speed = np.zeros(T)
+    speed[list(moving)] = v
+    speed[-1] = 0.0
+    x = np.r_[0.0, np.cumsum(speed[:-1])]
+    pose = np.zeros((T, 6), np.float32)
+    pose[:, 0] = x
+    pose[:, 3] = np.pi                                   # gripper pointing down
+    cmd = np.full(T, -1.0, np.float32)
+    cmd[list(closed_cmd)] = 1.0
+    actions = np.zeros((T, 7), np.float32)
+    actions[:-1, 0] = np.diff(x)
+    actions[:, 6] = cmd
+    opening = np.where(cmd > 0, 0.04, 0.07).astype(np.float32)
+    img = np.zeros((T, image_size, image_size, 3), np.uint8)
+    img[:, 0, 0, 0] = np.arange(T) % 256                 # tag each image with its step
+    return {"third": img, "wrist": img.copy(), "ee_pose": pose, "gripper": opening,
+            "actions": actions, "phase": np.zeros(T, np.int8), "subtask": np.zeros(T, np.int8),
+            "meta": {"instruction": "pick up the red cube and place it on the plate"}}
+
+
+# moving on 0-9, 18-24, 32-34, 41-58; pauses 10-17 (grasp), 25-31 (no gripper), 35-40 (release)
+_DATA_MOVING = [*range(0, 10), *range(18, 25), *range(32, 35), *range(41, 59)]
+_DATA_CLOSED = range(10, 35)
+
+
+def _data_expert_episode(pairs, rng, image_size=8, hold_grasp=7, hold_place=6, noise=5e-5):
+    """An expert like the simulator's: P-controlled moves (<= 2 cm/step, slowing near targets),
+    a still hold while the fingers close / open, ground-truth phase and sub-task labels.
+
+    pairs: [(object name, object xyz, target name, target xyz)], one pick-and-place each.
+    Sub-task 2k = pick k (includes the previous retreat), 2k+1 = place k; the last runs to the end.
+    """
+    pos = np.array([0.0, 0.0, 0.30])
+    opening, rec = 0.07, {k: [] for k in ("pose", "act", "open", "phase", "sub")}
+
+    def step(delta, cmd, phase, sub):
+        nonlocal pos, opening
+        opening += np.clip((0.04 if cmd > 0 else 0.07) - opening, -0.012, 0.012)
+        rec["pose"].append(np.r_[pos + rng.normal(0, noise, 3), np.pi, 0.0, 0.0])
+        rec["act"].append(np.r_[delta, 0, 0, 0, cmd])
+        rec["open"].append(opening)
+        rec["phase"].append(phase)
+        rec["sub"].append(sub)
+        pos = pos + delta
+
+    def move(goal, cmd, phase, sub):
+        while np.linalg.norm(goal - pos) > 0.002:
+            d = goal - pos
+            step(d / np.linalg.norm(d) * min(0.02, 0.35 * np.linalg.norm(d)), cmd, phase, sub)
+
+    for k, (_, obj, _, target) in enumerate(pairs):
+        obj, target = np.asarray(obj, float), np.asarray(target, float)
+        move(obj + [0, 0, 0.10], -1, 0, 2 * k)           # approach: above, then down
+        move(obj, -1, 0, 2 * k)
+        for _ in range(hold_grasp):                      # grasp: fingers close, hand still
+            step(np.zeros(3), 1, 1, 2 * k)
+        move(obj + [0, 0, 0.10], 1, 2, 2 * k + 1)        # transport: lift, over, down
+        move(target + [0, 0, 0.12], 1, 2, 2 * k + 1)
+        move(target + [0, 0, 0.03], 1, 2, 2 * k + 1)
+        for _ in range(hold_place):                      # place: fingers open, hand still
+            step(np.zeros(3), -1, 3, 2 * k + 1)
+        nxt = 2 * k + 2 if k + 1 < len(pairs) else 2 * k + 1
+        move(target + [0, 0, 0.15], -1, 4, nxt)          # retreat: lift
+    T = len(rec["act"])
+    names = [(o, t) for o, _, t, _ in pairs]
+    if len(pairs) == 1:
+        instruction = f"pick up the {names[0][0]} and place it on the {names[0][1]}"
+        subtasks = [f"pick up the {names[0][0]}", f"place the {names[0][0]} on the {names[0][1]}"]
+    else:
+        instruction = f"put both the {names[0][0]} and the {names[1][0]} in the {names[0][1]}"
+        subtasks = [s for o, t in names for s in (f"pick up the {o}", f"place the {o} in the {t}")]
+    return {"third": rng.integers(0, 256, (T, image_size, image_size, 3), dtype=np.uint8),
+            "wrist": rng.integers(0, 256, (T, image_size, image_size, 3), dtype=np.uint8),
+            "ee_pose": np.array(rec["pose"], np.float32), "gripper": np.array(rec["open"],
+                                                                               np.float32),
+            "actions": np.array(rec["act"], np.float32), "phase": np.array(rec["phase"], np.int8),
+            "subtask": np.array(rec["sub"], np.int8),
+            "meta": {"instruction": instruction, "task": "synthetic", "suite": "synthetic",
+                     "seed": 0, "image_size": image_size, "subtasks": subtasks,
+                     "phases": ["approach", "grasp", "transport", "place", "retreat"],
+                     "success": True}}
+
+
+def _data_expert_demos(n=4, seed=0):
+    rng = np.random.default_rng(seed)
+    demos = []
+    for i in range(n):
+        cube = [rng.uniform(0.3, 0.5), rng.uniform(-0.2, 0.0), 0.02]
+        plate = [rng.uniform(0.3, 0.5), rng.uniform(0.1, 0.3), 0.01]
+        if i % 2 == 0:
+            demos.append(_data_expert_episode([("red cube", cube, "plate", plate)], rng))
+        else:
+            cyl = [rng.uniform(0.2, 0.3), rng.uniform(-0.3, -0.1), 0.03]
+            demos.append(_data_expert_episode([("red cube", cube, "tray", plate),
+                                               ("blue cylinder", cyl, "tray", plate)], rng))
+    return demos
+
+
+# ---- aligner -----------------------------------------------------------------------------------
+
+def test_data_displacement_is_eq2_by_hand():
+    pose = np.zeros((5, 6))
+    pose[:, 0] = [0.0, 0.01, 0.03, 0.06, 0.06]           # steps of 1, 2, 3, 0 cm
+    speed = acvla.step_displacement(pose)
+    np.testing.assert_allclose(speed, [0.01, 0.02, 0.03, 0.0, 0.0], atol=1e-12)
+    # H = 3: D(A_t) = (|p_{t+1}-p_t| + |p_{t+2}-p_{t+1}|) / 3, zero motion past the end
+    np.testing.assert_allclose(acvla.chunk_displacement(speed, 3),
+                               [0.03 / 3, 0.05 / 3, 0.03 / 3, 0.0, 0.0], atol=1e-12)
+    # rpy wrap-around: +3.13 -> -3.13 rad is a 0.0132 rad turn, not 6.27
+    rot = np.zeros((2, 6))
+    rot[:, 3] = [3.13, -3.13]
+    assert acvla.step_displacement(rot, use_rpy=True)[0] == pytest.approx(2 * np.pi - 6.26)
+    assert acvla.step_displacement(rot)[0] == 0.0        # xyz only by default
+
+
+def test_data_aligner_cuts_at_exact_steps():
+    demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    cfg = acvla.AlignConfig(horizon=6, eps=1e-3)
+    al = acvla.align_demo(demo, ["pick up the red cube", "place the red cube on the plate"],
+                          1e-3, cfg)
+    # grasp run: transition at 10 + still chunks 10..13; motion resumes at 18
+    # pause run 25..27 (chunks inside 25..31) -> 32; release: transition 35, chunks 35..36 -> 41;
+    # the still last chunk (t = 59) touches the end and is no cut
+    assert al.cuts == [acvla.Cut(18, "close", (10, 13)), acvla.Cut(32, "still", (25, 27)),
+                       acvla.Cut(41, "open", (35, 36))]
+    assert al.ok, al.reason
+    assert [(s.start, s.end, s.phase) for s in al.segments] == [(0, 18, "pick"), (18, 60, "place")]
+    names = np.array(acvla.STEP_PHASES)[al.phase]
+    assert set(names[:18]) == {"pick"} and set(names[18:35]) == {"place"}
+    assert set(names[35:]) == {"release"}
+    # the timeline drawn in acvla.py's aligner comment: the same without the 25-31 pause
+    plain = _data_piecewise_demo([*range(0, 10), *range(18, 35), *range(41, 59)], _DATA_CLOSED)
+    drawn = acvla.align_demo(plain, ["pick up the cube", "place the cube on the plate"], 1e-3, cfg)
+    assert [(c.step, c.run) for c in drawn.cuts] == [(18, (10, 13)), (41, (35, 36))]
+    assert "".join("pPro"[p] for p in drawn.phase) == "p" * 18 + "P" * 17 + "r" * 25
+    # a third sub-task of another kind ends the place at the release cut and runs to the end
+    al3 = acvla.align_demo(demo, ["pick up the red cube", "place the red cube in the drawer",
+                                  "close the drawer"], 1e-3, cfg)
+    assert [(s.start, s.end, s.phase) for s in al3.segments] == [
+        (0, 18, "pick"), (18, 41, "place"), (41, 60, "other")]
+
+
+def test_data_other_subtasks_take_the_longest_pause_before_the_grasp():
+    cuts = [acvla.Cut(6, "still", (2, 3)), acvla.Cut(14, "still", (8, 12)),
+            acvla.Cut(30, "close", (22, 26)), acvla.Cut(50, "open", (44, 46))]
+    subs = ["turn on the stove", "pick up the moka pot", "place the moka pot on the stove"]
+    segs, reason = acvla.align_subtasks(subs, cuts, 70)
+    assert reason == ""
+    assert [(s.start, s.end, s.phase) for s in segs] == [(0, 14, "other"), (14, 30, "pick"),
+                                                         (30, 70, "place")]
+    segs, reason = acvla.align_subtasks(subs, cuts[2:], 70)   # no pause before the grasp
+    assert segs == [] and "need 1 pause" in reason
+
+
+def test_data_debounce_removes_flicker():
+    x = np.array([0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 1], bool)
+    assert acvla.debounce(x, 3).astype(int).tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1]
+    assert acvla.debounce(x, 1).tolist() == x.tolist()              # min_run 1 = off
+    assert acvla.debounce(np.array([1, 0, 0, 0, 0], bool), 3).tolist() == [False] * 5
+    assert acvla.debounce(np.array([1, 1], bool), 3).tolist() == [True, True]  # only run kept
+    # a one-step close command during the retreat is not a sub-task boundary
+    demo = _data_piecewise_demo(_DATA_MOVING, [*_DATA_CLOSED, 50])
+    subs = ["pick up the red cube", "place the red cube on the plate"]
+    al = acvla.align_demo(demo, subs, 1e-3, acvla.AlignConfig(eps=1e-3))
+    assert al.ok and [s.start for s in al.segments] == [0, 18]
+    raw = acvla.align_demo(demo, subs, 1e-3, acvla.AlignConfig(eps=1e-3, min_run=1))
+    assert not raw.ok and "do not match" in raw.reason
+
+
+def test_data_binarise_gripper_thresholds():
+    cmd = np.array([-1.0, -1.0, 1.0, 1.0, -1.0])
+    assert acvla.binarise_gripper(cmd, 0.0, True).tolist() == [False, False, True, True, False]
+    opening = np.array([0.07, 0.065, 0.05, 0.04, 0.07])              # metres
+    assert acvla.binarise_gripper(opening, 0.06, False).tolist() == [False, False, True, True,
+                                                                     False]
+
+
+def test_data_eps_two_means_on_bimodal_log_d():
+    rng = np.random.default_rng(0)
+    still = np.exp(rng.normal(np.log(2e-4), 0.3, 400))
+    moving = np.exp(rng.normal(np.log(1.5e-2), 0.3, 900))
+    fit = acvla.fit_eps([still, moving], d_floor=1e-5)
+    assert 1e-3 < fit.eps < 4e-3                          # ~ exp(mean of the two log centres)
+    assert fit.n_still == 400 and fit.n_moving == 900
+    assert fit.still == pytest.approx(2e-4, rel=0.1) and fit.moving == pytest.approx(1.5e-2,
+                                                                                     rel=0.1)
+    assert fit.separation > 0.9 and "two-means" in str(fit)
+    assert acvla.fit_eps([still, moving, [np.nan, np.inf]], d_floor=1e-5) == fit   # ignored
+    thr, lo, hi, n_lo, _ = acvla.two_means_1d([0.0, 1.0, 1.0, 9.0, 10.0])
+    assert (n_lo, lo, hi, thr) == (3, 2 / 3, 9.5, (2 / 3 + 9.5) / 2)   # checked by hand
+    with pytest.raises(ValueError, match="same displacement"):
+        acvla.fit_eps([np.full(50, 0.01)])
+    with pytest.raises(ValueError, match="need demos"):
+        acvla.fit_eps([])
+
+
+def test_data_count_mismatch_is_left_out_and_counted():
+    # a regrasp: close, open, close, open for an instruction with one pick and one place
+    closed = [*range(10, 20), *range(26, 35)]
+    demo = _data_piecewise_demo(range(59), closed)
+    subs = ["pick up the red cube", "place the red cube on the plate"]
+    al = acvla.align_demo(demo, subs, 1e-3, acvla.AlignConfig(eps=1e-3))
+    assert not al.ok and al.segments == [] and al.phase is None
+    assert "[close, open, close, open]" in al.reason and "[pick, place]" in al.reason
+    good = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    als = [acvla.align_demo(d, subs, 1e-3, acvla.AlignConfig(eps=1e-3)) for d in (good, demo)]
+    ds = acvla.build_dataset([good, demo], als, horizon=4)
+    assert ds.left_out == [(1, al.reason)] and ds.dropped == []
+    assert len(ds.full_ids) == 120 and len(ds.sub_ids) == 60   # left out: full samples only
+    # the wrist mask of a left-out demo falls back to the gripper command (closed)
+    second = ds.samples[ds.full_ids][60:]
+    assert second[:, acvla.SAMPLE_MASK].tolist() == [int(t in closed) for t in range(60)]
+
+
+def test_data_bad_demos_get_a_reason_never_lost():
+    subs = ["pick up the red cube", "place the red cube on the plate"]
+    cfg = acvla.AlignConfig(eps=1e-3)
+    nan = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    nan["ee_pose"][7, 1] = np.nan
+    short = {k: (v[:4] if isinstance(v, np.ndarray) else v)
+             for k, v in _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED).items()}
+    still = _data_piecewise_demo(_DATA_MOVING, [])                 # no gripper transition
+    noinstr = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    noinstr["meta"] = {"instruction": "  "}
+    demos = [nan, short, still, noinstr]
+    per_demo = acvla.decompose_demos(demos, acvla.RuleDecomposer())
+    assert per_demo[3] is None and per_demo[0] == subs
+    als = [acvla.align_demo(d, s, 1e-3, cfg) for d, s in zip(demos, per_demo)]
+    assert "NaN/inf in ee_pose at 1 step(s), first 7" in als[0].reason
+    assert als[1].reason == "too short: 4 steps < H = 6"
+    assert "gripper events [none]" in als[2].reason
+    assert als[3].reason == "no usable instruction"
+    ds = acvla.build_dataset(demos, als, horizon=8)
+    assert [i for i, _ in ds.dropped] == [0, 3] and [i for i, _ in ds.left_out] == [1, 2]
+    assert len(ds.full_ids) == 4 + 60 and len(ds.sub_ids) == 0    # short demo: padded chunks
+    with pytest.raises(ValueError, match="empty instruction"):
+        acvla.RuleDecomposer().decompose("   ")
+    with pytest.raises(TypeError, match="must be a str"):
+        acvla.RuleDecomposer().decompose(None)
+
+
+def test_data_expert_demos_boundaries_within_two_steps():
+    demos = _data_expert_demos(4)
+    subs = acvla.decompose_demos(demos, acvla.RuleDecomposer())
+    assert subs == [d["meta"]["subtasks"] for d in demos]          # rules = simulator strings
+    als, fit = acvla.align_demos(demos, subs, acvla.AlignConfig())
+    assert 2e-4 < fit.eps < 5e-3 and fit.separation > 0.7, fit
+    for d, al in zip(demos, als):
+        assert al.ok, al.reason
+        err = acvla.boundary_errors(al.segments, d["subtask"])
+        assert err is not None and err.max() <= 2, err
+        holding = al.phase == acvla.PHASE_PLACE
+        assert holding.sum() >= 0.9 * (d["phase"] == 2).sum()    # masked ~ ground-truth transport
+        assert not holding[d["phase"] == 0].any()                 # never while approaching
+    # the measured finger opening gives the same cuts within +-2 steps
+    als_o, _ = acvla.align_demos(demos, subs, acvla.AlignConfig(gripper="opening"))
+    for d, al in zip(demos, als_o):
+        err = acvla.boundary_errors(al.segments, d["subtask"])
+        assert al.ok and err.max() <= 2, (al.reason, err)
+
+
+# ---- decomposer --------------------------------------------------------------------------------
+
+_DATA_RULE_TABLE = [
+    ("pick up the red cube and place it on the plate",
+     ["pick up the red cube", "place the red cube on the plate"]),
+    ("put the red cube on the plate", ["pick up the red cube", "place the red cube on the plate"]),
+    ("pick up the red cube on the shelf and place it in the bowl",
+     ["pick up the red cube on the shelf", "place the red cube in the bowl"]),
+    ("put both the red cube and the blue cylinder in the tray",
+     ["pick up the red cube", "place the red cube in the tray", "pick up the blue cylinder",
+      "place the blue cylinder in the tray"]),
+    ("pick up the black bowl between the plate and the ramekin and place it on the plate",
+     ["pick up the black bowl between the plate and the ramekin",
+      "place the black bowl on the plate"]),
+    ("put the black bowl between the plate and the ramekin on the plate",
+     ["pick up the black bowl between the plate and the ramekin",
+      "place the black bowl on the plate"]),
+    ("pick up the black bowl next to the cookie box and place it on the plate",
+     ["pick up the black bowl next to the cookie box", "place the black bowl on the plate"]),
+    ("pick up the alphabet soup and place it in the basket",
+     ["pick up the alphabet soup", "place the alphabet soup in the basket"]),
+    ("Pick up the ketchup, then put it in the basket.",
+     ["pick up the ketchup", "place the ketchup in the basket"]),
+    ("put the wine bottle on top of the cabinet",
+     ["pick up the wine bottle", "place the wine bottle on top of the cabinet"]),
+    ("open the middle drawer of the cabinet", ["open the middle drawer of the cabinet"]),
+    ("turn on the stove", ["turn on the stove"]),
+    ("push the plate to the front of the stove", ["push the plate to the front of the stove"]),
+    ("open the top drawer and put the bowl inside",
+     ["open the top drawer", "pick up the bowl", "place the bowl inside the top drawer"]),
+    ("turn on the stove and put the moka pot on it",
+     ["turn on the stove", "pick up the moka pot", "place the moka pot on the stove"]),
+    ("put the black bowl in the bottom drawer of the cabinet and close it",
+     ["pick up the black bowl", "place the black bowl in the bottom drawer of the cabinet",
+      "close the bottom drawer of the cabinet"]),
+    ("put the white mug on the left plate and put the yellow and white mug on the right plate",
+     ["pick up the white mug", "place the white mug on the left plate",
+      "pick up the yellow and white mug", "place the yellow and white mug on the right plate"]),
+    ("put the white mug on the plate and put the chocolate pudding to the right of the plate",
+     ["pick up the white mug", "place the white mug on the plate", "pick up the chocolate pudding",
+      "place the chocolate pudding to the right of the plate"]),
+    ("put both moka pots on the stove",
+     ["pick up the first moka pot", "place the first moka pot on the stove",
+      "pick up the second moka pot", "place the second moka pot on the stove"]),
+    ("stack the black bowl at the front on the black bowl in the middle",
+     ["pick up the black bowl at the front",
+      "place the black bowl on the black bowl in the middle"]),
+]
+
+
+@pytest.mark.parametrize("instruction,expected", _DATA_RULE_TABLE)
+def test_data_rule_decomposer_table(instruction, expected):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                  # a parsed instruction never warns
+        assert acvla.RuleDecomposer().decompose(instruction) == expected
+
+
+def test_data_rule_decomposer_unparseable_comes_back_whole():
+    for text in ["tidy up the table", "stack the left bowl on the right bowl and place them in "
+                 "the tray", "put the cube"]:
+        with pytest.warns(acvla.DecomposeWarning, match="keeping it as one sub-task"):
+            assert acvla.RuleDecomposer().decompose(f"  {text} ") == [text]
+
+
+def test_data_few_shot_answers_are_the_rules_answers():
+    for question, answer in acvla.LLM_FEW_SHOT:
+        assert acvla.RuleDecomposer().decompose(question) == answer
+    msgs = acvla.llm_messages("put the red cube on the plate")
+    assert msgs[0]["role"] == "system" and msgs[-1] == {"role": "user",
+                                                        "content": "put the red cube on the plate"}
+    assert len(msgs) == 2 + 2 * len(acvla.LLM_FEW_SHOT)
+
+
+def test_data_docstring_examples_run():
+    import doctest
+    result = doctest.testmod(acvla)
+    assert result.attempted >= 1 and result.failed == 0
+
+
+def test_data_parse_llm_reply_is_strict():
+    instr = "pick up the red cube and place it on the plate"
+    good = '```json\n["Pick up the red cube.", "place the red cube on the plate"]\n```'
+    assert acvla.parse_llm_reply(good, instr) == ["pick up the red cube",
+                                                  "place the red cube on the plate"]
+    for bad, why in [("Sure! First pick up the cube.", "not JSON"), ('{"a": 1}', "not an array"),
+                     ("[]", "0 sub-tasks"), (json.dumps(["x"] * 9), "9 sub-tasks"),
+                     ('["pick up the red cube", ""]', "empty"),
+                     ('["wave hello to the user"]', "mentions nothing")]:
+        with pytest.raises(ValueError, match=why):
+            acvla.parse_llm_reply(bad, instr)
+
+
+class _DataLLMServer:
+    """A chat-completions server on 127.0.0.1; .mode picks the reply, .requests counts calls."""
+
+    def __init__(self):
+        self.mode, self.requests, self.bodies = "good", 0, []
+        owner = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *a):
+                pass
+
+            def do_POST(self):
+                owner.requests += 1
+                size = int(self.headers["Content-Length"])
+                owner.bodies.append(json.loads(self.rfile.read(size)))
+                if owner.mode == "timeout":
+                    time.sleep(1.0)
+                if owner.mode == "500":
+                    self.send_error(500, "boom")
+                    return
+                content = {"good": '["pick up the red cube", "place the red cube on the plate"]',
+                           "prose": "You should first pick up the red cube, then place it.",
+                           "malformed": '["pick up the red cube", "place the',
+                           "timeout": "[]"}[owner.mode]
+                body = json.dumps({"choices": [{"message": {"role": "assistant",
+                                                            "content": content}}]}).encode()
+                try:
+                    self.send_response(200)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(body)))
+                    self.end_headers()
+                    self.wfile.write(body)
+                except OSError:                  # the client gave up (timeout test)
+                    pass
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+def test_data_llm_decomposer_against_a_real_http_server(tmp_path):
+    server = _DataLLMServer()
+    try:
+        cfg = acvla.LLMConfig(url=server.url, model="tiny-test", api_key="k", timeout_s=0.5,
+                              retries=1, backoff_s=0.01)
+        llm = acvla.LLMDecomposer(cfg)
+        cache = acvla.CachedDecomposer(llm, tmp_path / "subtasks.json")
+        instr = "pick up the red cube and place it on the plate"
+        expected = ["pick up the red cube", "place the red cube on the plate"]
+        assert cache.decompose(instr) == expected and server.requests == 1
+        sent = server.bodies[-1]
+        assert sent["model"] == "tiny-test" and sent["messages"][-1]["content"] == instr
+        assert cache.decompose(instr) == expected and server.requests == 1   # from the cache
+        again = acvla.CachedDecomposer(acvla.LLMDecomposer(cfg), tmp_path / "subtasks.json")
+        assert again.decompose(instr) == expected and server.requests == 1   # from the file
+        other = "put the red cube on the plate"
+        for mode, calls, why in [("prose", 1, "not JSON"), ("malformed", 1, "not JSON"),
+                                 ("500", 2, "HTTP 500"), ("timeout", 2, "within 0.5 s")]:
+            server.mode, before = mode, server.requests
+            t0 = time.monotonic()
+            with pytest.warns(acvla.DecomposeWarning, match="using the rule-based"):
+                assert cache.decompose(other) == expected                    # rules fallback
+            assert time.monotonic() - t0 < 3.0
+            assert server.requests - before == calls, mode                   # retried or not
+            assert why in llm.fallbacks[other], (mode, llm.fallbacks[other])
+            assert other not in cache.entries                                # not cached
+        server.mode = "good"
+        assert cache.decompose(other) == expected and other not in llm.fallbacks
+        assert json.loads((tmp_path / "subtasks.json").read_text())["entries"][other] == expected
+        with pytest.raises(ValueError, match="written by decomposer 'llm:tiny-test'"):
+            acvla.CachedDecomposer(acvla.RuleDecomposer(), tmp_path / "subtasks.json")
+    finally:
+        server.close()
+    with pytest.warns(acvla.DecomposeWarning, match="cannot reach"):       # server gone
+        dead = acvla.LLMDecomposer(acvla.LLMConfig(url=server.url, model="m", timeout_s=0.5,
+                                                   retries=0))
+        assert dead.decompose("put the red cube on the plate")[0] == "pick up the red cube"
+    with pytest.raises(ValueError, match="http"):
+        acvla.LLMConfig(url="localhost:8000", model="m")
+
+
+# ---- datasets, sampler, batch contract ---------------------------------------------------------
+
+def _data_small_dataset(horizon=8):
+    demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    subs = ["pick up the red cube", "place the red cube on the plate"]
+    al = acvla.align_demo(demo, subs, 1e-3, acvla.AlignConfig(eps=1e-3))
+    return demo, acvla.build_dataset([demo, demo], [al, al], horizon=horizon)
+
+
+def test_data_chunks_pad_at_segment_end_with_zero_motion_and_last_gripper():
+    actions = np.arange(10 * 7, dtype=np.float32).reshape(10, 7)
+    chunk = acvla.gather_chunks(actions, np.array([5]), np.array([7]), 4)[0]   # (H, 7)
+    np.testing.assert_array_equal(chunk[:2], actions[5:7])
+    np.testing.assert_array_equal(chunk[2:, :6], 0.0)
+    np.testing.assert_array_equal(chunk[2:, 6], actions[6, 6])
+    demo, ds = _data_small_dataset()
+    assert ds.instructions == ["pick up the red cube and place it on the plate",
+                               "pick up the red cube", "place the red cube on the plate"]
+    row = np.flatnonzero((ds.samples[:, acvla.SAMPLE_STEP] == 14)
+                         & (ds.samples[:, acvla.SAMPLE_IS_SUB] == 1))[0]
+    assert ds.samples[row].tolist() == [14, 18, 1, 0, 1]          # pick segment ends at 18
+    raw = acvla.gather_chunks(ds.actions, ds.samples[[row], 0], ds.samples[[row], 1], 8)[0]
+    np.testing.assert_array_equal(raw[:4], demo["actions"][14:18])   # 14..17 real
+    np.testing.assert_array_equal(raw[4:, :6], 0.0)                 # 18.. no motion of the place
+    np.testing.assert_array_equal(raw[4:, 6], 1.0)                  # gripper stays closed
+    full = np.flatnonzero((ds.samples[:, 0] == 14) & (ds.samples[:, 4] == 0))[0]
+    raw_full = acvla.gather_chunks(ds.actions, ds.samples[[full], 0], ds.samples[[full], 1], 8)[0]
+    np.testing.assert_array_equal(raw_full, demo["actions"][14:22])  # the full demo goes on
+    end = np.flatnonzero((ds.samples[:, 0] == 57) & (ds.samples[:, 4] == 0))[0]  # episode end
+    raw_end = acvla.gather_chunks(ds.actions, ds.samples[[end], 0], ds.samples[[end], 1], 8)[0]
+    np.testing.assert_array_equal(raw_end[3:, :6], 0.0)
+
+
+def test_data_collate_returns_the_batch_contract():
+    demo, ds = _data_small_dataset(horizon=8)
+    rows = np.array([0, 1, 70, len(ds) - 1])
+    b = acvla.collate(ds, rows)
+    spec = {"third": (torch.uint8, (4, 4, 4, 3)), "wrist": (torch.uint8, (4, 4, 4, 3)),
+            "state": (torch.float32, (4, 7)), "instr": (torch.int64, (4,)),
+            "actions": (torch.float32, (4, 8, 7)), "mask_wrist": (torch.bool, (4,)),
+            "is_sub": (torch.bool, (4,))}
+    assert {k: (v.dtype, tuple(v.shape)) for k, v in b.items()} == spec
+    steps = ds.samples[rows, acvla.SAMPLE_STEP]
+    assert b["third"][:, 0, 0, 0].tolist() == (steps % 60).tolist()  # the image of step t
+    assert b["is_sub"].tolist() == ds.samples[rows, acvla.SAMPLE_IS_SUB].astype(bool).tolist()
+    assert b["mask_wrist"].tolist() == [ds.mask[s] for s in steps]
+    gripper = b["actions"][..., acvla.GRIPPER_DIM]
+    assert set(gripper.unique().tolist()) <= {-1.0, 1.0}              # left unnormalised
+    all_state = torch.from_numpy(acvla.normalise(ds.state, ds.stats, "state"))
+    assert all_state.mean(0).abs().max() < 1e-4                       # z-scored state
+    # mask = "place" phase: closed and carrying, not during the grasp hold nor the release
+    assert ds.mask[:60].tolist() == [18 <= t < 35 for t in range(60)]
+
+
+def test_data_stats_survive_a_weights_only_checkpoint(tmp_path):
+    _, ds = _data_small_dataset()
+    torch.save({"norm": ds.stats, "instructions": ds.instructions}, tmp_path / "c.pt")
+    back = torch.load(tmp_path / "c.pt", weights_only=True)
+    assert back["norm"] == ds.stats and back["instructions"] == ds.instructions
+    a = np.random.default_rng(0).normal(size=(3, 8, 7)).astype(np.float32)
+    np.testing.assert_allclose(acvla.unnormalise(acvla.normalise(a, back["norm"], "action"),
+                                                 back["norm"], "action"), a, atol=1e-5)
+    t = torch.from_numpy(acvla.normalise(a, back["norm"], "action"))
+    np.testing.assert_allclose(acvla.unnormalise(t, back["norm"], "action").numpy(), a, atol=1e-5)
+
+
+@pytest.mark.parametrize("ratio,batch", [(0.0, 8), (0.25, 8), (0.5, 5), (0.3, 7), (1.0, 6)])
+def test_data_sampler_exact_ratio_and_seeded(ratio, batch):
+    full, sub = np.arange(0, 50), np.arange(50, 70)
+    s = acvla.MixedSampler(full, sub, batch, ratio, np.random.default_rng(3))
+    batches = [s.next_batch() for _ in range(40)]
+    for b in batches:
+        assert len(b) == batch and (b >= 50).sum() == round(ratio * batch)
+    twin = acvla.MixedSampler(full, sub, batch, ratio, np.random.default_rng(3))
+    assert all(np.array_equal(b, twin.next_batch()) for b in batches)
+    other = acvla.MixedSampler(full, sub, batch, ratio, np.random.default_rng(4))
+    assert not all(np.array_equal(b, other.next_batch()) for b in batches)
+    drawn = np.concatenate(batches)
+    if ratio < 1:                        # every full sample once per pass of its pool
+        first = drawn[drawn < 50][:50]
+        assert sorted(first.tolist()) == list(range(50))
+
+
+def test_data_sampler_refuses_an_empty_pool():
+    with pytest.raises(ValueError, match="use r=0"):
+        acvla.MixedSampler(np.arange(5), np.zeros(0, np.int64), 4, 0.5, np.random.default_rng(0))
+    assert len(acvla.MixedSampler(np.arange(5), np.zeros(0, np.int64), 4, 0.0,
+                                  np.random.default_rng(0)).next_batch()) == 4
+    with pytest.raises(ValueError, match="sub_ratio"):
+        acvla.DataConfig(sub_ratio=1.5)
+
+
+# ---- CLI, as a user runs it --------------------------------------------------------------------
+
+def _data_write_demo_dir(folder, demos):
+    import sim_tasks
+    folder.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for i, d in enumerate(demos):
+        name = f"episode_{i:06d}.npz"
+        sim_tasks.save_demo(folder / name, d)
+        entries.append({"file": name, "task": d["meta"]["task"], "suite": d["meta"]["suite"],
+                        "instruction": d["meta"]["instruction"], "seed": i,
+                        "steps": len(d["actions"]), "success": True})
+    sim_tasks.write_index(folder, entries)
+
+
+def test_data_cli_decompose_and_align(tmp_path):
+    out = subprocess.run([sys.executable, "acvla.py", "decompose",
+                          "put both the red cube and the blue cylinder in the tray"],
+                         cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == ["pick up the red cube", "place the red cube in the tray",
+                                      "pick up the blue cylinder",
+                                      "place the blue cylinder in the tray"]
+    demos = _data_expert_demos(3)
+    bad = _data_piecewise_demo(range(59), [*range(10, 20), *range(26, 35)])   # a regrasp
+    bad["meta"].update(task="synthetic", suite="synthetic", subtasks=demos[0]["meta"]["subtasks"])
+    _data_write_demo_dir(tmp_path / "demos", demos + [bad])
+    out = subprocess.run([sys.executable, "acvla.py", "align", "--demos", str(tmp_path / "demos")],
+                         cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert "eps = " in text and "two-means" in text
+    assert "aligned 3 / 4 demos; left out 1" in text and "do not match" in text
+    assert "within +-2 steps: 5 / 5 = 100.0%" in text           # 1 + 3 + 1 boundaries
+    assert "gripper " in text and "|" in text                         # the timeline is drawn
+    out = subprocess.run([sys.executable, "acvla.py", "align", "--demos", str(tmp_path / "none")],
+                         cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "no index.json" in out.stderr
+
+
+# ==============================================================================================
+# acvla model: tokenizer, wrist mask, flow matching
+# ==============================================================================================
+def _model_live(cfg: PolicyConfig, seed: int = 0) -> VLAPolicy:
+    """A model whose every path is active: adaLN-Zero, FiLM and the output layer start at exactly
+    zero, which would make the velocity identically 0 and any 'inputs matter' check vacuous."""
+    torch.manual_seed(seed)
+    model = VLAPolicy(cfg)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    return model
+
+
+def _model_batch(cfg: PolicyConfig, B: int, seed: int = 0, L: int = 6) -> dict:
+    return random_model_batch(cfg, B, torch.Generator().manual_seed(seed), L=L)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tokenizer
+# ---------------------------------------------------------------------------------------------
+def test_model_tokenizer_round_trip_and_unknown_words():
+    tok = Tokenizer.build(["Put the black bowl on the plate.", "pick up the black bowl",
+                           "place it on the plate"])
+    assert tok.vocab[:2] == ["<pad>", "<unk>"] and len(tok) == 2 + 11
+    ids = tok.encode(["put the bowl on the PLATE", "put the mug on the stove", ""])
+    assert ids.dtype == torch.long and ids.shape == (3, 6)
+    assert tok.decode(ids)[0] == "put the bowl on the plate"  # lower-cased, known words
+    assert tok.decode(ids)[1] == "put the <unk> on the <unk>"  # unknown words -> UNK
+    assert ids[1, 2] == UNK_ID and ids[2].eq(PAD_ID).all()  # empty text -> all PAD
+    assert tok.split("bowl, then plate!") == ["bowl", ",", "then", "plate", "!"]
+    tok2 = Tokenizer.from_list(tok.to_list())  # what the checkpoint stores
+    assert torch.equal(tok2.encode(["pick up the plate."]), tok.encode(["pick up the plate."]))
+    assert tok.encode(["pick up"], length=5).shape == (1, 5)
+    with pytest.raises(ValueError, match="max_text_len"):
+        tok.encode(["pick up the black bowl"], length=3)
+    with pytest.raises(ValueError):
+        Tokenizer(["bowl", "<pad>", "<unk>"])
+
+
+def test_model_tokenizer_docstring_example_runs():
+    finder, runner = doctest.DocTestFinder(), doctest.DocTestRunner()
+    for t in finder.find(Tokenizer, "Tokenizer", globs={"Tokenizer": Tokenizer}):
+        runner.run(t)
+    assert runner.tries > 0 and runner.failures == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Config and shapes
+# ---------------------------------------------------------------------------------------------
+def test_model_config_validation():
+    with pytest.raises(ValueError, match="image_size"):
+        PolicyConfig(image_size=16)
+    with pytest.raises(ValueError, match="divisible"):
+        PolicyConfig(width=100, heads=3)
+    cfg = PolicyConfig(cnn_channels=[8, 16], cnn_strides=[2, 2])  # lists, as from JSON
+    assert cfg.cnn_channels == (8, 16)
+
+
+@pytest.mark.parametrize("size", [32, 64, 96])
+def test_model_shapes(size):
+    cfg = PolicyConfig.tiny(image_size=size)
+    model, b = _model_live(cfg), _model_batch(cfg, 3, L=5)
+    B, H, D, Ni, Nt = 3, cfg.horizon, cfg.action_dim, cfg.image_tokens, 1 + 5
+    pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
+    Np = 2 * Ni + Nt + 1
+    assert pre.tokens.shape == (B, Np, cfg.width) and pre.key_mask.shape == (B, Np)
+    assert pre.head_mask.shape == (B, 1, 1, Np + H) and len(pre.kv) == cfg.head_depth
+    assert pre.kv[0][0].shape == (B, cfg.head_heads, Np, cfg.head_width // cfg.head_heads)
+    v = model.velocity(pre, torch.randn(B, H, D), torch.rand(B))
+    assert v.shape == (B, H, D)
+    assert model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"]).shape == (B, H, D)
+    loss = model.flow_loss(b, torch.Generator().manual_seed(0))
+    assert loss.shape == () and torch.isfinite(loss)
+    groups = model.token_groups(5)
+    sizes = {g: s.stop - s.start for g, s in groups.items()}
+    assert sizes == dict(third=Ni, wrist=Ni, text=Nt, state=1, actions=H)
+    assert groups["actions"].stop == Np + H
+
+
+def test_model_film_puts_the_words_into_the_image_features():
+    """FiLM grounding is live: other words change the camera features, other pixels do not
+    change the FiLM vector (it is the instruction's alone, so no wrist pixel enters through it)."""
+    cfg = PolicyConfig.tiny()
+    model, b = _model_live(cfg), _model_batch(cfg, 2)
+    other = torch.flip(b["tokens"], dims=[1])
+    _, _, film_a = model.text(b["tokens"])
+    _, _, film_b = model.text(other)
+    feats = lambda film: model.cam_third(b["third"], film)  # noqa: E731
+    assert not torch.allclose(feats(film_a), feats(film_b))
+    pre = lambda tok: model.encode_prefix(b["third"], b["wrist"], b["state"], tok).tokens  # noqa
+    assert not torch.allclose(pre(b["tokens"]), pre(other))
+
+
+# ---------------------------------------------------------------------------------------------
+# Wrist-masked attention (paper Sec. 3.3)
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("cfg", [PolicyConfig.tiny(), PolicyConfig()], ids=["tiny", "default"])
+def test_model_wrist_mask_is_exact(cfg):
+    """With mask_wrist set no wrist pixel can change any output, bit for bit; without, they do."""
+    model, b = _model_live(cfg), _model_batch(cfg, 4)
+    mask = torch.tensor([True, False, True, False])
+    wrist2 = torch.randint(0, 256, b["wrist"].shape, generator=torch.Generator().manual_seed(9),
+                           dtype=torch.uint8)
+
+    def outputs(wrist):
+        pre = model.encode_prefix(b["third"], wrist, b["state"], b["tokens"], mask)
+        x = torch.randn(4, cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
+        v = model.velocity(pre, x, torch.full((4,), 0.3))
+        a = model.sample_actions(b["third"], wrist, b["state"], b["tokens"], mask,
+                                 generator=torch.Generator().manual_seed(2))
+        mass = model.head_attention_by_group(pre, x, torch.full((4,), 0.3))
+        return v, a, mass
+
+    (v1, a1, p1), (v2, a2, p2) = outputs(b["wrist"]), outputs(wrist2)
+    m, u = mask, ~mask
+    assert torch.equal(v1[m], v2[m]) and torch.equal(a1[m], a2[m])  # masked: bit-identical
+    assert not torch.allclose(v1[u], v2[u]) and not torch.allclose(a1[u], a2[u])  # live wrist
+    assert torch.equal(p1["wrist"][m], torch.zeros(2))  # the head gives wrist tokens no weight
+    assert (p1["wrist"][u] > 0).all()
+    assert all(torch.equal(p1[k][m], p2[k][m]) for k in p1)
+
+    # the loss of an all-masked batch, with the same noise draws, is bit-identical too
+    def loss(wrist):
+        batch = {**b, "wrist": wrist, "mask_wrist": torch.ones(4, dtype=torch.bool)}
+        return model.flow_loss(batch, torch.Generator().manual_seed(3))
+    assert torch.equal(loss(b["wrist"]), loss(wrist2))
+    model.zero_grad()
+    loss(b["wrist"]).backward()  # and the wrist encoder learns nothing from masked samples
+    assert all(p.grad is None or not p.grad.any() for p in model.cam_wrist.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in model.cam_third.parameters())
+    # ... and mask_wrist=None (inference default) means "not masked"
+    a3 = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"],
+                              generator=torch.Generator().manual_seed(2))
+    a4 = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"],
+                              torch.zeros(4, dtype=torch.bool), torch.Generator().manual_seed(2))
+    assert torch.equal(a3, a4) and not torch.equal(a3[m], a1[m])
+
+
+def test_model_no_nan_with_mask_and_padding():
+    cfg = PolicyConfig.tiny()
+    model, b = _model_live(cfg), _model_batch(cfg, 3)
+    b["tokens"][1] = PAD_ID  # an empty instruction: only the summary text token remains
+    b["tokens"][2, 2:] = PAD_ID
+    b["mask_wrist"] = torch.ones(3, dtype=torch.bool)  # and every wrist token removed
+    loss = model.flow_loss(b, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
+    assert torch.isfinite(a).all()
+
+
+def test_model_attend_masked_rows_match_explicit_softmax():
+    """SDPA with a boolean key mask == explicit masked softmax, masked keys get weight 0."""
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 3, n, 8, generator=g) for n in (5, 7, 7))
+    mask = torch.ones(2, 1, 1, 7, dtype=torch.bool)
+    mask[0, ..., 2:6] = False  # most keys of sample 0 masked
+    fast, _ = attend(q, k, v, mask)
+    slow, w = attend(q, k, v, mask, return_weights=True)
+    assert torch.isfinite(fast).all() and torch.allclose(fast, slow, atol=1e-6)
+    assert torch.equal(w[0, ..., 2:6], torch.zeros_like(w[0, ..., 2:6]))
+    assert torch.allclose(w.sum(-1), torch.ones(2, 3, 5))
+
+
+def test_model_attention_weights_use_forward_math():
+    cfg = PolicyConfig.tiny()
+    model, b = _model_live(cfg), _model_batch(cfg, 2)
+    pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
+    x, tau = torch.randn(2, cfg.horizon, cfg.action_dim), torch.rand(2)
+    v = model.velocity(pre, x, tau)
+    v_attn, attn = model.velocity(pre, x, tau, return_attn=True)
+    assert torch.allclose(v, v_attn, atol=1e-5) and len(attn) == cfg.head_depth
+    groups = model.head_attention_by_group(pre, x, tau)
+    assert torch.allclose(sum(groups.values()), torch.ones(2), atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Flow matching: convention, eq. 3, eq. 4, and "does it learn"
+# ---------------------------------------------------------------------------------------------
+def test_model_tau_distribution():
+    cfg = PolicyConfig()
+    tau = sample_tau(200_000, cfg, torch.Generator().manual_seed(0))
+    assert tau.min() >= 0 and tau.max() <= cfg.tau_max
+    # tau = s (1 - u), u ~ Beta(1.5, 1): E[tau] = s (1 - 1.5/2.5), P(tau < s/2) = 1 - 0.5^1.5
+    assert abs(tau.mean().item() - 0.999 * 0.4) < 3e-3
+    assert abs((tau < 0.999 / 2).float().mean().item() - (1 - 0.5 ** 1.5)) < 3e-3
+
+
+def test_model_flow_loss_is_eq3():
+    """x_tau = tau*A + (1-tau)*eps with target A - eps, drawing tau then eps from the generator."""
+    cfg = PolicyConfig.tiny()
+    model, b = _model_live(cfg), _model_batch(cfg, 4)
+    loss = model.flow_loss(b, torch.Generator().manual_seed(5))
+    g = torch.Generator().manual_seed(5)
+    tau = sample_tau(4, cfg, g)
+    eps = torch.randn(b["actions"].shape, generator=g)
+    A, t = b["actions"], tau[:, None, None]
+    pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
+    want = ((model.velocity(pre, t * A + (1 - t) * eps, tau) - (A - eps)) ** 2).mean()
+    assert torch.allclose(loss, want, atol=1e-6), "flow_loss does not follow eq. 3's convention"
+
+
+def test_model_sampler_is_eq4():
+    """sample_actions == a hand-written Euler loop over velocity() from tau=0 with step 1/K."""
+    cfg = PolicyConfig.tiny()
+    model, b = _model_live(cfg), _model_batch(cfg, 2)
+    K = 4
+    got = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"],
+                               generator=torch.Generator().manual_seed(1), num_steps=K)
+    with torch.no_grad():
+        pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"])
+        x = torch.randn(2, cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
+        for k in range(K):
+            x = x + model.velocity(pre, x, torch.full((2,), k / K)) / K
+    assert torch.allclose(got, x, atol=1e-5)
+
+
+@pytest.fixture
+def _model_one_thread():
+    """Tiny tensors run faster on one thread (no OpenMP hand-offs), much faster when other jobs
+    share the CPU; restored afterwards so that other tests keep their setting."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def test_model_flow_overfit_recovers_chunks(_model_one_thread):
+    """Does it learn: 4 fixed (observation, chunk) pairs, 300 AdamW steps; the loss falls 10x
+    and K=10 Euler steps from fresh noise land on each sample's own chunk: mean abs error < 0.15
+    (chunks are N(0, 1), so distinct chunks are ~1.1 apart; 0.04-0.08 when written)."""
+    cfg = PolicyConfig.tiny()
+    torch.manual_seed(0)
+    model = VLAPolicy(cfg)
+    b = _model_batch(cfg, 4, seed=1)
+    b["mask_wrist"] = torch.tensor([False, True, False, False])
+    rep = {k: v.repeat_interleave(4, 0) for k, v in b.items()}  # 4 noise draws per chunk a step
+    steps = 300
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 3e-3, total_steps=steps, pct_start=0.1)
+    g = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(steps):
+        loss = model.flow_loss(rep, g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
+    assert last < 0.1 * first, f"flow loss fell only from {first:.3f} to {last:.3f}"
+    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"],
+                             generator=torch.Generator().manual_seed(123))
+    err = (a - b["actions"]).abs().mean(dim=(1, 2))  # (4,)
+    dist = (a[:, None] - b["actions"][None]).abs().mean(dim=(2, 3))  # (4, 4) to every chunk
+    print("overfit: loss", first, "->", last, "mean abs error per chunk", err.tolist())
+    assert (err < 0.15).all(), f"sampled chunks off by {err.tolist()} (mean abs)"
+    assert torch.equal(dist.argmin(1), torch.arange(4)), "a sample landed on another's chunk"
+
+
+def test_model_bench_runs():
+    r = bench_model(PolicyConfig.tiny(), batch=4, iters=2)
+    assert set(r) == {"params", "ms_per_chunk", "train_samples_per_s"}
+    assert r["params"] > 0 and r["ms_per_chunk"] > 0 and r["train_samples_per_s"] > 0
+
+
+# ==============================================================================================
+# acvla training, checkpoints, evaluation, CLI, DDP
+# ==============================================================================================
+@pytest.fixture(scope="module")
+def _train_demos(tmp_path_factory):
+    """One 32 px expert demo per training task, shared by the training tests (~2 s)."""
+    import sim_tasks
+    folder = tmp_path_factory.mktemp("demos")
+    sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, episodes=1, image_size=32, log=lambda *_: None)
+    return folder
+
+
+def _train_cfg(demos, out, **kw):
+    return acvla.tiny_train_config(demos=str(demos), out=str(out), episodes=1, steps=6, warmup=2,
+                                   log_every=3, ckpt_every=100, **kw)
+
+
+def test_train_resume_continues_exactly(_train_demos, tmp_path):
+    quiet = lambda *a, **k: None
+    straight = acvla.train(_train_cfg(_train_demos, tmp_path / "a"), log=quiet)
+    cfg = _train_cfg(_train_demos, tmp_path / "b")
+    half = acvla.load_checkpoint(acvla.train(cfg, stop_at=3, log=quiet))
+    assert half["step"] == 3
+    resumed = acvla.train(cfg, resume=True, log=quiet)
+    a, b = acvla.load_checkpoint(straight), acvla.load_checkpoint(resumed)
+    assert a["step"] == b["step"] == 6
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert all(torch.equal(x, y) for x, y in zip(a["ema"], b["ema"]))
+    # the run really trained: weights moved after the step-3 checkpoint
+    h = half["model"]
+    assert any(not torch.equal(h[k], a["model"][k]) for k in h)
+    # self-describing: a policy loads from the file alone
+    policy = acvla.load_policy(straight)
+    assert policy.image_size == 32 and policy.tokenizer.vocab == a["vocab"]
+
+
+def test_checkpoint_errors_are_clear(_train_demos, tmp_path):
+    ckpt = acvla.train(_train_cfg(_train_demos, tmp_path / "run"), log=lambda *a, **k: None)
+    with pytest.raises(ValueError, match="other settings .*sub_ratio"):
+        acvla.train(_train_cfg(_train_demos, tmp_path / "run", sub_ratio=0.25), resume=True,
+                    log=lambda *a, **k: None)
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes(ckpt.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        acvla.load_checkpoint(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(ValueError, match="not an acvla-checkpoint-1 file"):
+        acvla.load_checkpoint(other)
+    with pytest.raises(ValueError, match="no checkpoint at"):
+        acvla.load_checkpoint(tmp_path / "missing.pt")
+    ck = acvla.load_checkpoint(ckpt)
+    ck["policy_config"]["head_depth"] += 1                 # weights no longer fit the config
+    with pytest.raises(ValueError, match="do not fit"):
+        acvla.Policy(ck)
+
+
+def test_train_config_validation():
+    with pytest.raises(ValueError, match="sub-ratio"):
+        acvla.TrainConfig(sub_ratio=1.5)
+    with pytest.raises(ValueError, match="exec-steps"):
+        acvla.TrainConfig(exec_steps=9, horizon=8)
+
+
+def test_mask_flag_reaches_the_model_only_in_training():
+    batch = {"third": torch.zeros(2, 4, 4, 3, dtype=torch.uint8), "wrist": torch.zeros(2, 4, 4, 3, dtype=torch.uint8),
+             "state": torch.zeros(2, 7), "actions": torch.zeros(2, 4, 7), "instr": torch.tensor([0, 1]),
+             "mask_wrist": torch.tensor([True, False])}
+    tokens = torch.tensor([[2, 3], [4, 0]])
+    on = acvla.model_batch(batch, tokens, True, "cpu")
+    off = acvla.model_batch(batch, tokens, False, "cpu")
+    assert on["mask_wrist"].tolist() == [True, False] and off["mask_wrist"].tolist() == [False, False]
+    assert on["tokens"].tolist() == [[2, 3], [4, 0]]
+
+
+def test_lr_schedule_warms_up_then_decays():
+    cfg = acvla.TrainConfig(steps=1000, warmup=100, lr=1e-3)
+    lrs = [acvla.lr_at(s, cfg) for s in range(1000)]
+    assert lrs[0] == pytest.approx(1e-5) and lrs[99] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(lrs[100:], lrs[101:]))
+    assert lrs[-1] == pytest.approx(1e-4, rel=0.01)
+
+
+def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "acvla.py", "train", "--tiny", "--demos", str(_train_demos),
+                        "--episodes", "1", "--steps", "4", "--log-every", "2", "--out", str(out),
+                        "--eval-episodes", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| Model | Spatial | Goal | Object | Long | Spatial-OOD | Goal-OOD | AVG |" in r.stdout
+    assert "ETA" in r.stdout and (out / "eval.json").exists()
+    r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(out / "checkpoint.pt"),
+                        "--suites", "goal_ood", "--episodes", "1", "--views", "no_wrist"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "eval_no_wrist.json").exists()
+    r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(tmp_path / "nope.pt")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "no checkpoint at" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_ddp_two_cpu_processes(_train_demos, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                        "--master_port", "29517", "acvla.py", "train", "--tiny",
+                        "--demos", str(_train_demos), "--episodes", "1", "--steps", "3",
+                        "--log-every", "1", "--out", str(out), "--eval-episodes", "0"],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert "x 2:" in r.stdout                               # both processes took part
+    ck = acvla.load_checkpoint(out / "checkpoint.pt")
+    assert ck["step"] == 3 and all(torch.isfinite(v).all() for v in ck["model"].values())
+
+
+# ==============================================================================================
+# piper: codec, transports, simulated arm, safety
+# ==============================================================================================
+_PIPER_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def _piper_wait(predicate, timeout_s=2.0):
+    """Poll predicate until true or timeout_s (tests never hang); returns its last value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value or time.monotonic() > deadline:
+            return value
+        time.sleep(0.005)
+
+
+@contextlib.contextmanager
+def _piper_sim_arm(limits=None, dry_run=False, enable=True, mode=piper.MOVE_P, speed=100, **sim_kw):
+    """A SimPiper and a connected PiperArm on one MemoryBus; everything is closed afterwards."""
+    bus = piper.MemoryBus()
+    sim = piper.SimPiper(bus.open("sim"), **sim_kw).start()
+    echoed = []
+    limits = limits or piper.SafetyLimits(feedback_timeout_s=0.5)  # generous: a loaded CI machine stalls threads
+    arm = piper.PiperArm(bus.open("host"), limits, dry_run=dry_run, echo=echoed.append)
+    try:
+        arm.connect(timeout_s=2.0)
+        if enable:
+            arm.enable(timeout_s=2.0)
+            arm.enter_can_control(mode, speed)
+        yield bus, sim, arm, echoed
+    finally:
+        arm.close()
+        sim.close()
+
+
+def _piper_hex(frames):
+    return [(f.can_id, f.data.hex()) for f in frames]
+
+
+# --- codec: byte-exact vectors from the fact sheet
+
+
+def test_piper_end_pose_vector():
+    # X=150.5 mm, Y=-20 mm, Z=300 mm, RX=180 deg, RY=0, RZ=-90.25 deg
+    frames = piper.encode_end_pose(0.1505, -0.020, 0.300, math.pi, 0.0, math.radians(-90.25))
+    assert _piper_hex(frames) == [(0x152, "00024be4ffffb1e0"), (0x153, "000493e00002bf20"),
+                                  (0x154, "00000000fffe9f76")]
+
+
+def test_piper_joint_vector():
+    q = np.radians([10, -20, 30, -40, 50, -60])
+    assert _piper_hex(piper.encode_joints(q)) == [(0x155, "00002710ffffb1e0"), (0x156, "00007530ffff63c0"),
+                                                  (0x157, "0000c350ffff15a0")]
+
+
+def test_piper_mode_gripper_enable_stop_vectors():
+    assert piper.encode_mode(piper.MOVE_P, 50) == piper.Frame(0x151, bytes.fromhex("0100320000000000"))
+    assert piper.encode_mode(piper.MOVE_J, 100).data.hex() == "0101640000000000"
+    assert piper.encode_mode(piper.MOVE_L, 0).data.hex() == "0102000000000000"
+    assert piper.encode_gripper(0.050, 1.0) == piper.Frame(0x159, bytes.fromhex("0000c35003e80100"))
+    assert piper.encode_gripper(0.0, 1.0, enable=False, clear_error=True).data.hex() == "0000000003e80200"
+    assert piper.encode_gripper(0.07, 5.0, enable=True, clear_error=True).data.hex() == "0001117013880300"
+    assert piper.encode_gripper(0.01, 0.0, enable=False).data.hex() == "0000271000000000"
+    assert piper.encode_enable(True) == piper.Frame(0x471, bytes.fromhex("0702000000000000"))
+    assert piper.encode_enable(False) == piper.Frame(0x471, bytes.fromhex("0701000000000000"))
+    assert piper.encode_estop() == piper.Frame(0x150, bytes.fromhex("0100000000000000"))
+    assert piper.encode_reset() == piper.Frame(0x150, bytes.fromhex("0200000000000000"))
+    assert piper.encode_master_slave() == piper.Frame(0x470, bytes.fromhex("fc00000000000000"))
+    assert piper.encode_master_slave(motion_output=False).data[0] == 0xFA
+    assert str(piper.encode_mode(piper.MOVE_P, 50)) == "151#0100320000000000"  # cansend syntax
+
+
+def test_piper_decode_feedback_vectors():
+    # 0x2A1: CAN control, collision, MOVE J, teach off, moving, point 3, J2 over limit + J6 comm error
+    s = piper.decode(piper.Frame(0x2A1, bytes.fromhex("0107010001030220")))
+    assert (s.ctrl_mode, s.arm_status, s.mode_feed, s.motion_status, s.trajectory_num) == (1, 7, 1, 1, 3)
+    assert s.angle_limit_joints == [2] and s.comm_error_joints == [6]
+    # 0x2A3: Z = 300 mm, RX = 180 deg
+    p = piper.decode(piper.Frame(0x2A3, bytes.fromhex("000493e00002bf20")))
+    assert p.first_axis == 2 and p.feedback and p.values == pytest.approx((0.3, math.pi))
+    # 0x2A8: 50 mm, effort -1 N*m (signed i16 0xFC18), enabled (bit 6) + driver error (bit 5)
+    g = piper.decode(piper.Frame(0x2A8, bytes.fromhex("0000c350fc186000")))
+    assert g.width_m == pytest.approx(0.05) and g.effort_nm == pytest.approx(-1.0)
+    assert g.enabled and g.faults == ["driver error"]
+    # 0x251: motor 1, speed -1.5 rad/s (0xFA24), current 2 A (0x07D0), position raw 1234
+    h = piper.decode(piper.Frame(0x251, bytes.fromhex("fa2407d0000004d2")))
+    assert (h.motor, h.speed_rad_s, h.current_a, h.position_raw) == (1, -1.5, 2.0, 1234)
+    assert h.effort_nm == pytest.approx(2 * 1.18125)
+    h4 = piper.decode(piper.Frame(0x254, bytes.fromhex("000003e800000000")))
+    assert h4.motor == 4 and h4.effort_nm == pytest.approx(0.95844)
+    # 0x263: motor 3, 24.5 V (245), driver 41 C, motor -5 C (0xFB), enabled + collision, 0.5 A
+    m = piper.decode(piper.Frame(0x263, bytes.fromhex("00f50029fb5001f4")))
+    assert (m.motor, m.bus_voltage_v, m.driver_temp_c, m.motor_temp_c) == (3, 24.5, 41.0, -5.0)
+    assert m.enabled and m.faults == ["collision protection tripped"] and m.bus_current_a == 0.5
+
+
+def test_piper_round_trip_every_frame_type():
+    pose = (0.1234567, -0.2, 0.31, 3.0, -1.2, 0.5)
+    parts = [piper.decode(f) for f in piper.encode_end_pose(*pose)] + \
+            [piper.decode(f) for f in piper.encode_end_pose_feedback(pose)]
+    half_lsb = [0.5e-6] * 3 + [0.5 / piper.RAD_TO_WIRE] * 3  # rounding error bound: 0.0005 mm, 0.0005 deg
+    for p in parts:
+        for k in range(2):
+            assert abs(p.values[k] - pose[p.first_axis + k]) <= half_lsb[p.first_axis + k] + 1e-12
+    assert [p.feedback for p in parts] == [False] * 3 + [True] * 3
+    q = (0.1, 1.5, -2.0, 0.3, -1.0, 2.0)
+    for frames, fb in ((piper.encode_joints(q), False), (piper.encode_joint_feedback(q), True)):
+        for f in frames:
+            j = piper.decode(f)
+            assert j.feedback == fb
+            assert np.abs(np.subtract(j.values, q[j.first_joint:j.first_joint + 2])).max() <= 0.5 / piper.RAD_TO_WIRE
+    mode = piper.decode(piper.encode_mode(piper.MOVE_L, 42))
+    assert mode == piper.ModeCommand(piper.CTRL_CAN, piper.MOVE_L, 42, 0, 0)
+    grip = piper.decode(piper.encode_gripper(0.0333, 2.5, enable=True, clear_error=True))
+    assert grip == piper.GripperCommand(0.0333, 2.5, True, True, False)
+    assert piper.decode(piper.encode_enable(True)) == piper.EnableCommand(7, True)
+    assert piper.decode(piper.encode_enable(False)) == piper.EnableCommand(7, False)
+    assert piper.decode(piper.encode_estop()).emergency_stop == 1
+    assert piper.decode(piper.encode_reset()).emergency_stop == 2
+    assert piper.decode(piper.encode_master_slave()) == piper.MasterSlaveConfig(0xFC, 0, 0, 0)
+    status = piper.ArmStatus(1, 0, 2, 0, 1, 7, 0x2101)
+    assert piper.decode(piper.encode_arm_status(status)) == status
+    grip_fb = piper.decode(piper.encode_gripper_feedback(0.0421, -0.75, 0x40))
+    assert grip_fb == piper.GripperFeedback(0.0421, -0.75, 0x40)
+    assert piper.decode(piper.encode_motor_high_speed(5, -2.25, 1.5, -77)) == piper.MotorHighSpeed(5, -2.25, 1.5, -77)
+    assert piper.decode(piper.encode_motor_low_speed(6, 24.1, 35, -3, 0x40, 0.123)) == \
+        piper.MotorLowSpeed(6, 24.1, 35.0, -3.0, 0x40, 0.123)
+
+
+def test_piper_rounding_and_range_errors():
+    # explicit rounding to the nearest 0.001 mm / 0.001 deg, not truncation
+    assert piper.encode_end_pose(0.0000006, 0.0000004, 0, 0, 0, 0)[0].data.hex() == "0000000100000000"
+    assert piper.encode_joints(np.radians([0.0006, -0.0006, 0, 0, 0, 0]))[0].data.hex() == "00000001ffffffff"
+    bad = [lambda: piper.encode_end_pose(1.5, 0, 0, 0, 0, 0),  # beyond 1 m
+           lambda: piper.encode_end_pose(0, 0, 0, math.radians(362), 0, 0),
+           lambda: piper.encode_end_pose(float("nan"), 0, 0, 0, 0, 0),
+           lambda: piper.encode_joints([7.0, 0, 0, 0, 0, 0]),  # more than a turn
+           lambda: piper.encode_joints([0, 0, 0, 0, 0]),  # five values
+           lambda: piper.encode_gripper(-0.001, 1.0),
+           lambda: piper.encode_gripper(0.2, 1.0),
+           lambda: piper.encode_gripper(0.05, 5.1),
+           lambda: piper.encode_mode(piper.MOVE_P, 101),
+           lambda: piper.encode_mode(piper.MOVE_P, -1),
+           lambda: piper.encode_mode(3, 50)]  # MOVE C is not supported
+    for make in bad:
+        with pytest.raises(piper.WireRangeError):
+            make()
+
+
+def test_piper_decode_malformed_and_unknown():
+    with pytest.raises(piper.DecodeError):
+        piper.decode(piper.Frame(0x2A1, b"\x00\x01"))  # short
+    with pytest.raises(piper.DecodeError):
+        piper.decode(piper.Frame(0x2A2, bytes.fromhex("7fffffff00000000")))  # 2147 m: abnormal
+    with pytest.raises(piper.DecodeError):
+        piper.decode(piper.Frame(0x2A5, bytes.fromhex("0098968000000000")))  # 10000 deg
+    with pytest.raises(piper.DecodeError):
+        piper.decode(piper.Frame(0x471, bytes.fromhex("0705000000000000")))  # neither enable nor disable
+    assert piper.decode(piper.Frame(0x476, bytes(8))) is None  # an ack this shim does not decode
+    assert piper.decode(piper.Frame(0x2B1, bytes(8))) is None  # a shifted feedback ID
+
+
+def test_piper_doctests_and_fk_rest_pose():
+    assert doctest.testmod(piper).failed == 0
+    # the SDK's zero-joint pose: x 56.128 mm, y 0, z 213.266 mm, rx 0, ry 85 deg, rz 0
+    pose = piper.forward_kinematics(np.zeros(6))
+    assert pose == pytest.approx([0.056128, 0.0, 0.213266, 0.0, math.radians(85), 0.0], abs=1e-6)
+    r = piper.euler_to_matrix(0.3, -0.4, 2.0)
+    assert piper.matrix_to_euler(r) == pytest.approx((0.3, -0.4, 2.0))
+
+
+# --- transports
+
+
+def test_piper_slcan_format_and_parse():
+    assert piper.format_slcan(piper.encode_enable(True)) == b"t47180702000000000000\r"
+    assert piper.parse_slcan(b"t2A1801000000000000000") == piper.Frame(0x2A1, bytes.fromhex("0100000000000000"))
+    assert piper.parse_slcan(b"t1233aabbcc1a2b") == piper.Frame(0x123, b"\xaa\xbb\xcc")  # with timestamp
+    assert piper.parse_slcan(b"T000002A120102") == piper.Frame(0x2A1, b"\x01\x02")  # extended
+    assert piper.parse_slcan(b"z") is None and piper.parse_slcan(b"") is None and piper.parse_slcan(b"r1230") is None
+    for bad in (b"t2A18010203", b"t2A1", b"tXYZ8", b"t2A19" + b"00" * 9):
+        with pytest.raises(piper.DecodeError):
+            piper.parse_slcan(bad)
+
+
+def test_piper_slcan_over_a_pty():
+    master, slave = os.openpty()
+    bus = piper.SlcanBus(os.ttyname(slave), open_delay_s=0.0)
+    try:
+        init = b""
+        while b"O\r" not in init:
+            assert _piper_wait(lambda: select.select([master], [], [], 0.05)[0], 2.0)
+            init += os.read(master, 100)
+        assert b"C\r" in init and b"S8\r" in init and init.index(b"S8\r") < init.index(b"O\r")
+        bus.send(piper.encode_enable(True))
+        assert os.read(master, 100) == b"t47180702000000000000\r"
+        # an ack, a garbled line, then one frame split across two writes
+        os.write(master, b"z\rt2A1XX\rt2A18010000")
+        assert bus.recv(0.05) is None
+        os.write(master, b"00000000000\r")
+        assert bus.recv(1.0) == piper.Frame(0x2A1, bytes.fromhex("0100000000000000"))
+        assert bus.bad_lines == 1
+    finally:
+        bus.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_piper_slcan_busy_and_missing_port():
+    import fcntl
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    holder = os.open(path, os.O_RDWR | os.O_NOCTTY)
+    fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another program owns the port
+    try:
+        with pytest.raises(piper.PiperConnectionError, match="busy"):
+            piper.SlcanBus(path, open_delay_s=0.0)
+    finally:
+        os.close(holder)
+        os.close(master)
+        os.close(slave)
+    with pytest.raises(piper.PiperConnectionError, match="no serial port"):
+        piper.SlcanBus("/dev/piper-test-no-such-port", open_delay_s=0.0)
+    with pytest.raises(piper.PiperConnectionError, match="bit/s"):
+        piper.SlcanBus("/dev/null", bitrate=33_333, open_delay_s=0.0)
+
+
+def test_piper_socketcan_pack_and_interface_checks(tmp_path, monkeypatch):
+    raw = piper.pack_socketcan(piper.encode_enable(True))
+    assert raw == (0x471).to_bytes(4, sys.byteorder) + bytes.fromhex("08000000" "0702000000000000")
+    assert piper.unpack_socketcan(raw) == piper.encode_enable(True)
+    ext = piper._CAN_FRAME.pack(0x2A1 | piper.CAN_EFF_FLAG, 2, b"\x01\x02".ljust(8, b"\0"))
+    assert piper.unpack_socketcan(ext) == piper.Frame(0x2A1, b"\x01\x02")
+    assert piper.unpack_socketcan(piper._CAN_FRAME.pack(0x20000004, 8, bytes(8))) is None  # error frame
+    with pytest.raises(piper.PiperConnectionError, match="no network interface"):
+        piper.check_can_interface("can9", sysfs_net=str(tmp_path))
+    can0 = tmp_path / "can0"
+    can0.mkdir()
+    (can0 / "type").write_text("280\n")
+    (can0 / "flags").write_text("0x80\n")
+    with pytest.raises(piper.PiperConnectionError, match="is down"):
+        piper.check_can_interface("can0", sysfs_net=str(tmp_path))
+    (can0 / "flags").write_text("0x1\n")
+    monkeypatch.setattr(piper, "_read_can_bitrate", lambda channel: 500_000)
+    with pytest.raises(piper.PiperConnectionError, match="runs at 500000 bit/s"):
+        piper.check_can_interface("can0", sysfs_net=str(tmp_path))
+    monkeypatch.setattr(piper, "_read_can_bitrate", lambda channel: 1_000_000)
+    piper.check_can_interface("can0", sysfs_net=str(tmp_path))  # fine now
+    (can0 / "type").write_text("1\n")
+    with pytest.raises(piper.PiperConnectionError, match="not a CAN interface"):
+        piper.check_can_interface("can0", sysfs_net=str(tmp_path))
+
+
+def test_piper_python_can_adapter(monkeypatch):
+    sent = []
+
+    class _PiperFakeMessage:
+        def __init__(self, arbitration_id=0, data=b"", is_extended_id=False, is_error_frame=False,
+                     is_remote_frame=False):
+            self.arbitration_id, self.data, self.is_extended_id = arbitration_id, data, is_extended_id
+            self.is_error_frame, self.is_remote_frame = is_error_frame, is_remote_frame
+
+    class _PiperFakeBus:
+        def __init__(self, interface, channel, bitrate):
+            assert (interface, channel, bitrate) == ("pcan", "PCAN_USBBUS1", 1_000_000)
+            self.inbox = [_PiperFakeMessage(0x2A8, bytes(8)), _PiperFakeMessage(0, b"", is_error_frame=True)]
+
+        def send(self, msg):
+            sent.append(msg)
+
+        def recv(self, timeout):
+            return self.inbox.pop(0) if self.inbox else None
+
+        def shutdown(self):
+            pass
+
+    monkeypatch.setitem(sys.modules, "can", types.SimpleNamespace(Bus=_PiperFakeBus, Message=_PiperFakeMessage))
+    bus = piper.PythonCanBus("pcan", "PCAN_USBBUS1")
+    bus.send(piper.encode_estop())
+    assert sent[0].arbitration_id == 0x150 and sent[0].data == bytes.fromhex("0100000000000000")
+    assert not sent[0].is_extended_id
+    assert bus.recv(0.1) == piper.Frame(0x2A8, bytes(8))
+    assert bus.recv(0.1) is None and bus.recv(0.1) is None
+    bus.close()
+
+
+def test_piper_memory_bus_does_not_echo():
+    bus = piper.MemoryBus()
+    a, b = bus.open("a"), bus.open("b")
+    a.send(piper.encode_estop())
+    assert b.recv(0.5) == piper.encode_estop() and a.recv(0) is None
+    with pytest.raises(ValueError):
+        a.send(piper.Frame(0x800, bytes(8)))
+
+
+# --- the simulated arm through PiperArm
+
+
+def test_piper_sim_end_to_end():
+    with _piper_sim_arm(mode=piper.MOVE_J) as (bus, sim, arm, _):
+        assert _piper_wait(lambda: arm.state().status.ctrl_mode == piper.CTRL_CAN)
+        st = arm.state()
+        assert all(st.motors_enabled)
+        q = st.joints + np.array([0.05, 0.05, -0.05, 0.05, 0.05, 0.05])
+        sent = arm.move_to_joints(q)
+        assert sent == pytest.approx(q)
+        assert _piper_wait(lambda: np.abs(arm.state().joints - q).max() < 1e-4)
+        arm.enter_can_control(piper.MOVE_P, 100)
+        target = arm.state().ee_pose + np.array([0.01, -0.01, 0.005, 0, 0, 0])
+        arm.move_to_pose(target)
+        assert _piper_wait(lambda: np.abs(arm.state().ee_pose[:3] - target[:3]).max() < 5e-4)
+        arm.set_gripper(0.03)
+        assert _piper_wait(lambda: abs(arm.state().gripper.width_m - 0.03) < 1e-4)
+        assert arm.state().gripper.enabled
+        arm.stop()  # hold: the measured pose goes out as the target, then moves are refused
+        assert arm.hold_reason == "stop() called"
+        with pytest.raises(piper.SafetyError, match="holding"):
+            arm.move_to_pose(target)
+        arm.disable(timeout_s=2.0)
+        assert not any(arm.state().motors_enabled)
+        sent_ids = [f.can_id for _, name, f in bus.log if name == "memory:host"]
+        assert sent_ids[:1] == [0x471] and 0x151 in sent_ids and 0x159 in sent_ids and sent_ids[-1] == 0x471
+
+
+def test_piper_enable_timeout_and_master_arm():
+    with _piper_sim_arm(enable=False, enable_delay_s=60.0) as (_, sim, arm, _e):
+        with pytest.raises(piper.PiperTimeout, match="did not report enabled"):
+            arm.enable(timeout_s=0.2)
+    with _piper_sim_arm(enable=False) as (_, sim, arm, _e):
+        sim.teach_input = True
+        assert _piper_wait(lambda: arm.state().status.ctrl_mode == piper.CTRL_LINKAGE_TEACH_INPUT)
+        with pytest.raises(piper.SafetyError, match="teach-input"):
+            arm.enable(timeout_s=0.5)
+
+
+def test_piper_refuses_disabled_error_state_master_and_foreign_commander():
+    with _piper_sim_arm(enable=False) as (bus, sim, arm, _):
+        with pytest.raises(piper.SafetyError, match="not reported enabled"):
+            arm.enter_can_control(piper.MOVE_P, 50)
+    with _piper_sim_arm() as (bus, sim, arm, _):
+        pose = arm.state().ee_pose
+        sim.arm_status = 0x07
+        assert _piper_wait(lambda: arm.state().status.arm_status == 0x07)
+        with pytest.raises(piper.SafetyError, match="collision"):
+            arm.move_to_pose(pose)
+        sim.arm_status = piper.ARM_NORMAL
+        sim.teach_input = True
+        assert _piper_wait(lambda: arm.state().status.ctrl_mode == piper.CTRL_LINKAGE_TEACH_INPUT)
+        with pytest.raises(piper.SafetyError, match="teach-input"):
+            arm.move_to_pose(pose)
+        sim.teach_input = False
+        assert _piper_wait(lambda: arm.state().status.ctrl_mode == piper.CTRL_CAN)
+        arm.move_to_pose(pose)  # fine again
+        bus.open("master").send(piper.encode_joints(np.zeros(6))[0])  # a teach arm sends 0x155
+        assert _piper_wait(lambda: arm.state().counts["foreign_commands"] == 1)
+        with pytest.raises(piper.SafetyError, match="another node"):
+            arm.move_to_pose(pose)
+
+
+def test_piper_emergency_stop():
+    with _piper_sim_arm() as (bus, sim, arm, _):
+        arm.emergency_stop()
+        assert _piper_wait(lambda: arm.state().status.arm_status == 0x01)
+        assert piper.encode_estop() in [f for _, name, f in bus.log if name == "memory:host"]
+        with pytest.raises(piper.SafetyError):
+            arm.move_to_pose(arm.state().ee_pose)
+        arm.resume()
+        with pytest.raises(piper.SafetyError, match="emergency stop"):  # the arm itself still reports it
+            arm.move_to_pose(arm.state().ee_pose)
+
+
+# --- safety limits
+
+
+def test_piper_workspace_and_step_limits():
+    lim = piper.SafetyLimits(workspace_min_m=(0.1, -0.2, 0.1), workspace_max_m=(0.4, 0.2, 0.5),
+                             max_step_m=0.02, max_step_rad=0.1)
+    measured = np.array([0.39, 0.0, 0.3, 3.1, 0.0, 0.0])
+    out, notes = piper.limit_pose_target([0.45, 0.0, 0.3, 3.1, 0.0, 0.0], measured, lim)
+    assert out[0] == pytest.approx(0.4) and "workspace" in notes[0] and len(notes) == 1  # box, 1 cm step is fine
+    out, notes = piper.limit_pose_target([0.30, 0.0, 0.3, 3.1, 0.0, 0.0], measured, lim)
+    assert out[0] == pytest.approx(0.37) and "position step" in notes[0]  # 9 cm asked, 2 cm given
+    out, notes = piper.limit_pose_target([0.39, 0.0, 0.3, -3.1, 0.0, 0.5], measured, lim)
+    # rx 3.1 -> -3.1 is a 0.08 rad step (wrapped), rz 0 -> 0.5 is clipped to 0.1
+    assert _piper_wrap_close(out[3], -3.1) and out[5] == pytest.approx(0.1) and len(notes) == 1
+    out, notes = piper.limit_pose_target(measured, measured, lim)
+    assert out == pytest.approx(measured) and notes == []
+    with pytest.raises(piper.SafetyError):
+        piper.limit_pose_target([np.nan] * 6, measured, lim)
+    width, notes = piper.limit_gripper(0.09, lim)
+    assert width == pytest.approx(0.07) and notes
+
+
+def _piper_wrap_close(a, b):
+    return abs(float(piper.wrap_angle(a - b))) < 1e-9
+
+
+def test_piper_joint_limits():
+    lim = piper.SafetyLimits(max_step_rad=0.1)
+    measured = np.array([2.6, 0.05, -0.05, 0.0, 0.0, 0.0])
+    q, notes = piper.limit_joint_target([2.7, -0.2, 0.1, 0.05, 0.0, 0.0], measured, lim)
+    assert q == pytest.approx([2.6179, 0.0, 0.0, 0.05, 0.0, 0.0]) and len(notes) == 3
+    q, notes = piper.limit_joint_target([0.0, 0.05, -0.05, 0.0, 0.0, 0.0], measured, lim)
+    assert q[0] == pytest.approx(2.5) and "joint step" in notes[0]
+    with pytest.raises(ValueError):
+        piper.SafetyLimits(workspace_min_m=(0.5, 0, 0), workspace_max_m=(0.1, 1, 1))
+
+
+def test_piper_limits_through_the_arm():
+    lim = piper.SafetyLimits(on_violation="raise", max_step_m=0.01)
+    with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
+        pose = arm.state().ee_pose
+        with pytest.raises(piper.SafetyError, match="position step"):
+            arm.move_to_pose(pose + np.array([0.05, 0, 0, 0, 0, 0]))
+        with pytest.raises(piper.SafetyError, match="workspace"):
+            arm.move_to_pose(np.r_[pose[0], pose[1], 0.05, pose[3:]])
+        n = len(sim.received)
+        arm.move_to_pose(pose + np.array([0.005, 0, 0, 0, 0, 0]))  # within the limits: goes out
+        assert _piper_wait(lambda: len(sim.received) >= n + 4)
+    with _piper_sim_arm(mode=piper.MOVE_J) as (bus, sim, arm, _):
+        arm.limits.max_step_rad = 3.0
+        with pytest.raises(piper.SafetyError, match="outside the workspace box"):
+            arm.move_to_joints([0.0, 2.0, -0.3, 0.0, 0.5, 0.0])  # flange at z = 0.034 m, below the box
+    with _piper_sim_arm() as (bus, sim, arm, _):  # clip mode (the default) brings it in instead
+        pose = arm.state().ee_pose
+        sent = arm.move_to_pose(pose + np.array([0.05, 0, 0, 0, 0, 0]))
+        assert sent[0] - pose[0] == pytest.approx(0.02) and arm.clipped == 1
+
+
+def test_piper_rate_limit():
+    with _piper_sim_arm(limits=piper.SafetyLimits(max_rate_hz=20.0)) as (bus, sim, arm, _):
+        t0 = time.monotonic()
+        for _ in range(5):
+            arm.set_gripper(0.02)
+        assert time.monotonic() - t0 >= 4 / 20.0 - 0.01
+        times = [t for t, name, f in bus.log if name == "memory:host" and f.can_id == 0x159][-5:]
+        assert min(np.diff(times)) >= 1 / 20.0  # spacing is measured send to send
+
+
+def test_piper_watchdog_policy_stall_holds_measured_pose():
+    with _piper_sim_arm(limits=piper.SafetyLimits(policy_timeout_s=0.2)) as (bus, sim, arm, _):
+        pose = arm.state().ee_pose
+        arm.move_to_pose(pose + np.array([0.01, 0, 0, 0, 0, 0]))
+        assert _piper_wait(lambda: arm.hold_reason, 2.0)
+        assert "no command" in arm.hold_reason
+        # the hold is a second pose group: the measured pose at the moment of the trip
+        xy = [piper.decode(f).values for _, name, f in bus.log if name == "memory:host" and f.can_id == 0x152]
+        assert len(xy) == 2 and xy[1] == pytest.approx(tuple(arm.state().ee_pose[:2]), abs=1e-3)
+        with pytest.raises(piper.SafetyError, match="holding"):
+            arm.move_to_pose(pose)
+        arm.resume()
+        arm.move_to_pose(arm.state().ee_pose)
+
+
+def test_piper_watchdog_stale_feedback():
+    with _piper_sim_arm(limits=piper.SafetyLimits(feedback_timeout_s=0.2, policy_timeout_s=5.0)) as (bus, sim, arm, _):
+        arm.move_to_pose(arm.state().ee_pose)
+        n_sent = sum(1 for _, name, _f in bus.log if name == "memory:host")
+        sim.mute = True
+        assert _piper_wait(lambda: arm.hold_reason, 2.0)
+        assert "stale" in arm.hold_reason
+        assert sum(1 for _, name, _f in bus.log if name == "memory:host") == n_sent  # nothing sent blind
+        arm.resume()
+        with pytest.raises(piper.SafetyError, match="stale"):
+            arm.move_to_pose(arm.state().ee_pose)
+
+
+def test_piper_reader_survives_malformed_frames():
+    with _piper_sim_arm(enable=False) as (bus, sim, arm, _):
+        noise = bus.open("noise")
+        for frame in (piper.Frame(0x2A1, b"\x00"), piper.Frame(0x2A5, bytes.fromhex("7fffffff00000000")),
+                      piper.Frame(0x2A8, b""), piper.Frame(0x123, bytes(8)), piper.Frame(0x2B1, bytes(8))):
+            noise.send(frame)
+        assert _piper_wait(lambda: arm.state().counts["malformed"] == 3 and arm.state().counts["unknown"] == 2)
+        assert arm.state().unknown_ids[0x2B1] == 1
+        n = arm.state().counts["decoded"]
+        assert _piper_wait(lambda: arm.state().counts["decoded"] > n + 20)  # still reading
+        assert all(t.is_alive() for t in arm._threads)
+
+
+def test_piper_connect_timeout_says_what_to_check():
+    bus = piper.MemoryBus()
+    arm = piper.PiperArm(bus.open("host"))
+    try:
+        with pytest.raises(piper.PiperTimeout, match="powered on.*1000000"):
+            arm.connect(timeout_s=0.2)
+        bus.open("shifted").send(piper.Frame(0x2B1, bytes(8)))
+        with pytest.raises(piper.PiperTimeout, match="0x470"):
+            arm.connect(timeout_s=0.2)
+    finally:
+        arm.close()
+
+
+def test_piper_dry_run_prints_instead_of_sending():
+    with _piper_sim_arm(dry_run=True) as (bus, sim, arm, echoed):
+        pose = arm.state().ee_pose
+        arm.move_to_pose(pose + np.array([0.005, 0, 0, 0, 0, 0]), gripper_m=0.05)
+        time.sleep(0.05)
+        assert not any(name == "memory:host" for _, name, _f in bus.log)  # nothing reached the bus
+        assert len(sim.received) == 0
+        ids = [f.can_id for f in arm.dry_run_frames]
+        assert ids[0] == 0x471 and ids[-5:] == [0x151, 0x152, 0x153, 0x154, 0x159]
+        assert any(line.startswith("dry-run  152#") for line in echoed)
+
+
+def test_piper_ctrl_c_never_cuts_a_frame_group():
+    class _PiperInterruptingBus(piper.MemoryPort):
+        def send(self, frame):
+            if frame.can_id == 0x153:  # Ctrl-C arrives mid-pose
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)
+            super().send(frame)
+
+    bus = piper.MemoryBus()
+    sim = piper.SimPiper(bus.open("sim")).start()
+    host = _PiperInterruptingBus(bus, "host", 10_000)
+    bus._ports.append(host)
+    arm = piper.PiperArm(host)
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        arm.connect()
+        arm.enable()
+        arm.enter_can_control(piper.MOVE_P, 50)
+        with pytest.raises(KeyboardInterrupt):
+            arm.move_to_pose(arm.state().ee_pose)
+        ids = [f.can_id for _, name, f in bus.log if name == "memory:host"]
+        assert ids[-4:] == [0x151, 0x152, 0x153, 0x154]  # the whole group went out first
+        assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
+    finally:
+        arm.close()
+        sim.close()
+
+
+# --- policy glue and CLI
+
+
+def test_piper_action_to_targets():
+    pose = np.array([0.2, 0.0, 0.3, 3.1, 0.5, 0.0])
+    target, width = piper.action_to_targets([0.01, -0.02, 0.0, 0.1, 0.0, -0.1, -1.0], pose)
+    assert target == pytest.approx([0.21, -0.02, 0.3, 3.2 - 2 * math.pi, 0.5, -0.1]) and width == pytest.approx(0.07)
+    assert piper.action_to_targets(np.zeros(7), pose)[1] == pytest.approx(0.035)
+    assert piper.action_to_targets([0, 0, 0, 0, 0, 0, 1.0], pose)[1] == 0.0
+    assert piper.action_to_targets([0, 0, 0, 0, 0, 0, 3.0], pose)[1] == 0.0  # clipped to +1
+    with pytest.raises(piper.PiperError, match="shape"):
+        piper.action_to_targets(np.zeros(6), pose)
+    with pytest.raises(piper.SafetyError):
+        piper.action_to_targets([np.inf] + [0] * 6, pose)
+
+
+def test_piper_run_policy_on_the_sim():
+    class _PiperFakePolicy:
+        image_size = 32
+
+        def __init__(self):
+            self.obs = []
+
+        def act(self, obs, instruction):
+            assert instruction == "pick up the cup"
+            self.obs.append(obs)
+            return np.array([0.004, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+    policy = _PiperFakePolicy()
+    with _piper_sim_arm(enable=False) as (bus, sim, arm, _):
+        x0 = arm.state().ee_pose[0]
+        steps = piper.run_policy(arm, policy, "pick up the cup", piper.BlankCamera(), piper.BlankCamera(),
+                                 rate_hz=20.0, max_steps=5, speed_pct=100, echo=lambda *a: None)
+        assert steps == 5 and arm.hold_reason == "stop() called"
+        o = policy.obs[0]
+        assert o["third"].shape == (32, 32, 3) and o["third"].dtype == np.uint8 and o["wrist"].shape == (32, 32, 3)
+        assert o["ee_pose"].shape == (6,) and o["ee_pose"].dtype == np.float32
+        assert o["gripper"].shape == () and o["gripper"].dtype == np.float32
+        assert _piper_wait(lambda: arm.state().ee_pose[0] - x0 > 0.008)  # moved +x (up to 5 x 4 mm)
+        assert _piper_wait(lambda: arm.state().gripper.width_m > 0.06)  # -1 = open, 0.07 m
+
+
+def test_piper_load_policy_errors(monkeypatch):
+    monkeypatch.setitem(sys.modules, "acvla", types.ModuleType("acvla"))
+    with pytest.raises(piper.PiperError, match="load_policy"):
+        piper.load_policy("ckpt.pt")
+    assert isinstance(piper.load_policy("demo"), piper.DemoPolicy)
+    img = piper.square_resize(np.arange(480 * 640 * 3, dtype=np.uint32).reshape(480, 640, 3).astype(np.uint8), 64)
+    assert img.shape == (64, 64, 3) and img.dtype == np.uint8
+
+
+def test_piper_cli_help_status_and_dry_run():
+    def _run(*args):
+        return subprocess.run([sys.executable, "piper.py", *args], cwd=_PIPER_DIR, capture_output=True, text=True,
+                              timeout=30)
+
+    out = _run("--help")
+    assert out.returncode == 0 and "status" in out.stdout and "run" in out.stdout
+    out = _run("status", "--sim")
+    assert out.returncode == 0, out.stderr
+    assert "standby, normal" in out.stdout and "pose:" in out.stdout and "drivers: J1 off" in out.stdout
+    out = _run("run", "--sim", "--ckpt", "demo", "--steps", "2", "--rate", "20", "--dry-run")
+    assert out.returncode == 0, out.stderr
+    assert "dry-run  471#0702000000000000" in out.stdout and "dry-run  152#" in out.stdout
+    out = _run("status", "--can", "piper-test-none0")
+    assert out.returncode == 2 and "no network interface" in out.stderr
+
+
+def test_piper_cli_ctrl_c_holds_and_exits(tmp_path):
+    log_path = tmp_path / "run.log"
+    with open(log_path, "w") as log_file:
+        proc = subprocess.Popen([sys.executable, "piper.py", "run", "--sim", "--ckpt", "demo", "--rate", "20"],
+                                cwd=_PIPER_DIR, stdout=log_file, stderr=subprocess.STDOUT,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        try:
+            assert _piper_wait(lambda: "step     1" in log_path.read_text(), 15.0), log_path.read_text()
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=10) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=5)
+    out = log_path.read_text()
+    assert "holding: stop() called" in out and "Ctrl-C: stopped" in out
