@@ -1878,6 +1878,8 @@ class TrainConfig:
     """r, share of sub-task samples in every batch (0 = raw demos only, 1 = sub-tasks only)"""
     mask: bool = True
     """hide the wrist view for "place"-phase samples in training (sec. 3.3)"""
+    mask_prob: float = 0.5
+    """chance that a "place"-phase sample is masked; 1.0 masks them all (see model_batch)"""
     horizon: int = 8
     """H, actions per predicted chunk"""
     exec_steps: int = 4
@@ -1903,6 +1905,9 @@ class TrainConfig:
         if not 1 <= self.exec_steps <= self.horizon:
             raise ValueError(f"--exec-steps {self.exec_steps}: between 1 and the horizon "
                              f"{self.horizon}")
+        if not 0.0 < self.mask_prob <= 1.0:
+            raise ValueError(f"--mask-prob {self.mask_prob}: a probability in (0, 1]; use "
+                             f"--no-mask to switch masking off")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"--ema {self.ema}: a decay in [0, 1), e.g. 0.999; 0 = off")
 
@@ -1966,11 +1971,22 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     return ds
 
 
-def model_batch(batch: dict, instr_tokens: torch.Tensor, mask: bool, device) -> dict:
-    """collate() output -> the model's inputs: token ids looked up, mask switched on/off."""
+def model_batch(batch: dict, instr_tokens: torch.Tensor, mask_prob: float,
+                generator: torch.Generator, device) -> dict:
+    """collate() output -> the model's inputs: token ids looked up, the wrist mask drawn.
+
+    A "place"-phase sample has its wrist view hidden with probability mask_prob (0 = no mask).
+    Why not always (mask_prob = 1): inference is unchanged (sec. 3.3), so at test time the model
+    sees the wrist view in every place phase; if training never showed it one, that input is
+    out of distribution. Measured here: with mask_prob = 1 and the wrist visible at inference,
+    a trained policy stops moving as soon as it has grasped (0% success on every suite). Masking
+    half the place samples keeps the pressure to ground placement in the third-person view and
+    the words, and shows the model the input it will get.
+    """
     out = {k: batch[k].to(device) for k in ("third", "wrist", "state", "actions")}
     out["tokens"] = instr_tokens[batch["instr"]].to(device)                 # (B, L)
-    out["mask_wrist"] = batch["mask_wrist"].to(device) & mask               # (B,) bool
+    draw = torch.rand(len(batch["instr"]), generator=generator, device=generator.device)
+    out["mask_wrist"] = (batch["mask_wrist"] & (draw.cpu() < mask_prob)).to(device)  # (B,)
     return out
 
 
@@ -2070,13 +2086,15 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
 
     say(f"training {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters on "
         f"{device}{f' x {world}' if world > 1 else ''}: {cfg.steps} steps, batch {cfg.batch_size}, "
-        f"sub-task ratio {cfg.sub_ratio}, wrist mask {'on' if cfg.mask else 'off'}")
-    t0, seen, losses = time.time(), 0, []
+        f"sub-task ratio {cfg.sub_ratio}, wrist mask "
+        f"{f'on (p = {cfg.mask_prob})' if cfg.mask else 'off'}")
+    t_log, losses = time.time(), []           # rate and ETA over the last log interval
     logf = open(out / "train_log.jsonl", "a") if rank == 0 else None
     model.train()
     for step in range(start, min(cfg.steps, stop_at or cfg.steps)):
-        batch = model_batch(collate(ds, sampler.next_batch()), instr_tokens, cfg.mask, device)
-        noise.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)   # tau and eps of eq. 3
+        noise.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)   # mask draw, tau, eps
+        batch = model_batch(collate(ds, sampler.next_batch()), instr_tokens,
+                            cfg.mask_prob if cfg.mask else 0.0, noise, device)
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         loss = net(batch, noise)
@@ -2085,13 +2103,13 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
         if ema is not None:
-            with torch.no_grad():
-                torch._foreach_lerp_(ema, [p.detach() for p in model.parameters()], 1 - cfg.ema)
+            with torch.no_grad():                 # ema <- ema + (1 - decay) * (p - ema)
+                for e, p in zip(ema, model.parameters()):
+                    e.lerp_(p, 1 - cfg.ema)
         losses.append(loss.item())
-        seen += 1
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
-            rate = seen / (time.time() - t0)
+            rate = len(losses) / (time.time() - t_log)
             eta = (cfg.steps - done) / rate
             say(f"step {done:6d}/{cfg.steps}  loss {np.mean(losses):.4f}  "
                 f"{rate:.1f} steps/s ({rate * cfg.batch_size:.0f} samples/s)  ETA {eta // 60:.0f}m{eta % 60:02.0f}s")
@@ -2099,7 +2117,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                 logf.write(json.dumps({"step": done, "loss": float(np.mean(losses)),
                                        "lr": lr_at(step, cfg), "steps_per_s": rate}) + "\n")
                 logf.flush()
-            losses = []
+            t_log, losses = time.time(), []
         if done % cfg.ckpt_every == 0 or done in (cfg.steps, stop_at):
             checkpoint(done)
     if logf:
@@ -2116,7 +2134,7 @@ class Policy:
     Chunks of H actions are predicted with K Euler steps (eq. 4) and the first exec_steps are
     executed open-loop before re-planning. The wrist view is never masked at inference unless
     mask_at_inference; `views` blanks a camera (black frames) for the view ablation (Table 3).
-    Batched: act() takes a list of observations (one per parallel episode).
+    act() serves one episode (a robot); act_batch() steps parallel episodes with one forward pass.
     """
 
     def __init__(self, ck: dict, device="cpu", use_ema: bool = True, exec_steps: int | None = None,
@@ -2165,8 +2183,8 @@ class Policy:
         a[..., GRIPPER_DIM] = np.where(a[..., GRIPPER_DIM] > 0, 1.0, -1.0)
         return a
 
-    def act(self, obs: list[dict], instructions: list[str]) -> np.ndarray:
-        """One action per episode, (B, 7); re-plans the episodes whose queue ran out."""
+    def act_batch(self, obs: list[dict], instructions: list[str]) -> np.ndarray:
+        """One action per parallel episode, (B, 7); re-plans those whose queue ran out."""
         if len(self.queues) != len(obs):
             self.reset(len(obs))
         empty = [i for i, q in enumerate(self.queues) if not q]
@@ -2175,6 +2193,10 @@ class Policy:
             for i, c in zip(empty, chunks):
                 self.queues[i] = list(c[:self.exec_steps])
         return np.stack([q.pop(0) for q in self.queues])
+
+    def act(self, obs: dict, instruction: str) -> np.ndarray:
+        """One observation dict (sim_tasks.observation_spec) -> one action (7,), e.g. on a robot."""
+        return self.act_batch([obs], [instruction])[0]
 
 
 VIEWS = ("both", "no_third", "no_wrist")
@@ -2212,7 +2234,7 @@ def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
         policy.reset(len(group))
         instr = group[0][0].task.instruction
         while live:
-            actions = policy.act([obs[i] for i in live], [instr] * len(live))
+            actions = policy.act_batch([obs[i] for i in live], [instr] * len(live))
             keep, queues = [], []
             for i, a, q in zip(live, actions, policy.queues):
                 obs[i], ok[i], done = group[i][0].step(a)

@@ -1069,17 +1069,25 @@ def test_train_config_validation():
         acvla.TrainConfig(sub_ratio=1.5)
     with pytest.raises(ValueError, match="exec-steps"):
         acvla.TrainConfig(exec_steps=9, horizon=8)
+    with pytest.raises(ValueError, match="mask-prob"):
+        acvla.TrainConfig(mask_prob=0.0)
 
 
-def test_mask_flag_reaches_the_model_only_in_training():
-    batch = {"third": torch.zeros(2, 4, 4, 3, dtype=torch.uint8), "wrist": torch.zeros(2, 4, 4, 3, dtype=torch.uint8),
-             "state": torch.zeros(2, 7), "actions": torch.zeros(2, 4, 7), "instr": torch.tensor([0, 1]),
-             "mask_wrist": torch.tensor([True, False])}
+def test_mask_is_drawn_for_place_samples_only():
+    B = 4000
+    batch = {"third": torch.zeros(B, 4, 4, 3, dtype=torch.uint8), "wrist": torch.zeros(B, 4, 4, 3, dtype=torch.uint8),
+             "state": torch.zeros(B, 7), "actions": torch.zeros(B, 4, 7), "instr": torch.arange(B) % 2,
+             "mask_wrist": torch.arange(B) % 4 == 0}
     tokens = torch.tensor([[2, 3], [4, 0]])
-    on = acvla.model_batch(batch, tokens, True, "cpu")
-    off = acvla.model_batch(batch, tokens, False, "cpu")
-    assert on["mask_wrist"].tolist() == [True, False] and off["mask_wrist"].tolist() == [False, False]
-    assert on["tokens"].tolist() == [[2, 3], [4, 0]]
+    g = lambda: torch.Generator().manual_seed(0)
+    always = acvla.model_batch(batch, tokens, 1.0, g(), "cpu")
+    half = acvla.model_batch(batch, tokens, 0.5, g(), "cpu")
+    off = acvla.model_batch(batch, tokens, 0.0, g(), "cpu")
+    assert torch.equal(always["mask_wrist"], batch["mask_wrist"]) and not off["mask_wrist"].any()
+    assert not (half["mask_wrist"] & ~batch["mask_wrist"]).any()          # never outside "place"
+    assert abs(half["mask_wrist"].sum().item() / batch["mask_wrist"].sum().item() - 0.5) < 0.05
+    assert torch.equal(half["mask_wrist"], acvla.model_batch(batch, tokens, 0.5, g(), "cpu")["mask_wrist"])
+    assert always["tokens"][:2].tolist() == [[2, 3], [4, 0]]
 
 
 def test_lr_schedule_warms_up_then_decays():
@@ -1103,6 +1111,11 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert (out / "eval_no_wrist.json").exists()
+    # the same checkpoint drives the simulated PIPER through piper.py's control loop
+    r = subprocess.run([sys.executable, "piper.py", "run", "--sim", "--ckpt", str(out / "checkpoint.pt"),
+                        "--instruction", "put the red cube in the bowl", "--steps", "3"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
     r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(tmp_path / "nope.pt")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "no checkpoint at" in r.stderr and "Traceback" not in r.stderr
