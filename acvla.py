@@ -1880,6 +1880,10 @@ class TrainConfig:
     """hide the wrist view for "place"-phase samples in training (sec. 3.3)"""
     mask_prob: float = 0.5
     """chance that a "place"-phase sample is masked; 1.0 masks them all (see model_batch)"""
+    state_noise: float = 0.2
+    """std of Gaussian noise added to the normalised state in training (see model_batch)"""
+    image_shift: int = 2
+    """random shift of each training image by up to this many pixels (0 = off)"""
     horizon: int = 8
     """H, actions per predicted chunk"""
     exec_steps: int = 4
@@ -1971,23 +1975,46 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     return ds
 
 
-def model_batch(batch: dict, instr_tokens: torch.Tensor, mask_prob: float,
-                generator: torch.Generator, device) -> dict:
-    """collate() output -> the model's inputs: token ids looked up, the wrist mask drawn.
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """(B, S, S, 3) uint8 -> the same images moved by up to `pad` pixels (edge pixels repeat)."""
+    if pad == 0:
+        return images
+    B, S = images.shape[:2]
+    padded = F.pad(images.permute(0, 3, 1, 2).float(), (pad,) * 4, mode="replicate")  # (B,3,S+2p,S+2p)
+    dx, dy = torch.randint(0, 2 * pad + 1, (2, B), generator=generator, device=generator.device).tolist()
+    out = torch.stack([padded[b, :, dy[b]:dy[b] + S, dx[b]:dx[b] + S] for b in range(B)])  # (B,3,S,S)
+    return out.permute(0, 2, 3, 1).to(torch.uint8)
 
-    A "place"-phase sample has its wrist view hidden with probability mask_prob (0 = no mask).
-    Why not always (mask_prob = 1): inference is unchanged (sec. 3.3), so at test time the model
-    sees the wrist view in every place phase; if training never showed it one, that input is
-    out of distribution. Measured here: with mask_prob = 1 and the wrist visible at inference,
-    a trained policy stops moving as soon as it has grasped (0% success on every suite). Masking
-    half the place samples keeps the pressure to ground placement in the third-person view and
-    the words, and shows the model the input it will get.
+
+def model_batch(batch: dict, instr_tokens: torch.Tensor, cfg: TrainConfig,
+                generator: torch.Generator, device) -> dict:
+    """collate() output -> the model's inputs: token ids looked up, augmentations and the wrist
+    mask drawn from `generator` (so a resumed run draws the same ones).
+
+    Why the augmentations: every demo of a task starts from nearly the same layout, so the state
+    and the pixels almost time-stamp a trajectory, and a policy trained on them alone learns a
+    lookup table: 7 mm off the demonstrated path, its next chunk was garbage (it closed the
+    gripper in mid-air). Noise on the state and small image shifts make it act from what it sees.
+
+    A "place"-phase sample has its wrist view hidden with probability cfg.mask_prob. Why not
+    always: inference is unchanged (sec. 3.3), so at test time the model sees the wrist view in
+    every place phase; if training never showed it one, that input is out of distribution.
+    Measured here: with mask_prob = 1 and the wrist visible at inference, a trained policy stops
+    moving as soon as it has grasped. Masking half the place samples keeps the pressure to ground
+    placement in the third-person view and the words, and shows the model the input it will get.
     """
-    out = {k: batch[k].to(device) for k in ("third", "wrist", "state", "actions")}
-    out["tokens"] = instr_tokens[batch["instr"]].to(device)                 # (B, L)
-    draw = torch.rand(len(batch["instr"]), generator=generator, device=generator.device)
-    out["mask_wrist"] = (batch["mask_wrist"] & (draw.cpu() < mask_prob)).to(device)  # (B,)
-    return out
+    B = len(batch["instr"])
+    g_dev = generator.device
+    state = batch["state"] + cfg.state_noise * torch.randn(batch["state"].shape, generator=generator,
+                                                            device=g_dev).cpu()
+    draw = torch.rand(B, generator=generator, device=g_dev).cpu()
+    mask_prob = cfg.mask_prob if cfg.mask else 0.0
+    return {"third": random_shift(batch["third"], cfg.image_shift, generator).to(device),
+            "wrist": random_shift(batch["wrist"], cfg.image_shift, generator).to(device),
+            "state": state.to(device),                                          # (B, 7)
+            "actions": batch["actions"].to(device),                             # (B, H, 7)
+            "tokens": instr_tokens[batch["instr"]].to(device),                  # (B, L)
+            "mask_wrist": (batch["mask_wrist"] & (draw < mask_prob)).to(device)}  # (B,)
 
 
 def save_checkpoint(path: Path, **payload) -> None:
@@ -2093,8 +2120,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     model.train()
     for step in range(start, min(cfg.steps, stop_at or cfg.steps)):
         noise.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)   # mask draw, tau, eps
-        batch = model_batch(collate(ds, sampler.next_batch()), instr_tokens,
-                            cfg.mask_prob if cfg.mask else 0.0, noise, device)
+        batch = model_batch(collate(ds, sampler.next_batch()), instr_tokens, cfg, noise, device)
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         loss = net(batch, noise)

@@ -1080,14 +1080,27 @@ def test_mask_is_drawn_for_place_samples_only():
              "mask_wrist": torch.arange(B) % 4 == 0}
     tokens = torch.tensor([[2, 3], [4, 0]])
     g = lambda: torch.Generator().manual_seed(0)
-    always = acvla.model_batch(batch, tokens, 1.0, g(), "cpu")
-    half = acvla.model_batch(batch, tokens, 0.5, g(), "cpu")
-    off = acvla.model_batch(batch, tokens, 0.0, g(), "cpu")
+    cfg = lambda **kw: acvla.TrainConfig(state_noise=0.0, image_shift=0, **kw)
+    always = acvla.model_batch(batch, tokens, cfg(mask_prob=1.0), g(), "cpu")
+    half = acvla.model_batch(batch, tokens, cfg(mask_prob=0.5), g(), "cpu")
+    off = acvla.model_batch(batch, tokens, cfg(mask=False), g(), "cpu")
     assert torch.equal(always["mask_wrist"], batch["mask_wrist"]) and not off["mask_wrist"].any()
     assert not (half["mask_wrist"] & ~batch["mask_wrist"]).any()          # never outside "place"
     assert abs(half["mask_wrist"].sum().item() / batch["mask_wrist"].sum().item() - 0.5) < 0.05
-    assert torch.equal(half["mask_wrist"], acvla.model_batch(batch, tokens, 0.5, g(), "cpu")["mask_wrist"])
-    assert always["tokens"][:2].tolist() == [[2, 3], [4, 0]]
+    assert torch.equal(half["mask_wrist"], acvla.model_batch(batch, tokens, cfg(mask_prob=0.5), g(), "cpu")["mask_wrist"])
+    assert always["tokens"][:2].tolist() == [[2, 3], [4, 0]] and torch.equal(always["state"], batch["state"])
+    noisy = acvla.model_batch(batch, tokens, acvla.TrainConfig(state_noise=0.2), g(), "cpu")
+    assert abs(noisy["state"].std().item() - 0.2) < 0.01
+
+
+def test_random_shift_moves_whole_images():
+    img = torch.zeros(3, 8, 8, 3, dtype=torch.uint8)
+    img[:, 3:5, 3:5] = 255                                                # a 2x2 bright square
+    out = acvla.random_shift(img, 2, torch.Generator().manual_seed(1))
+    assert out.shape == img.shape and out.dtype == torch.uint8
+    assert all((o == 255).sum() == 2 * 2 * 3 for o in out)              # moved, never cut or blurred
+    assert not all(torch.equal(o, img[0]) for o in out)
+    assert torch.equal(acvla.random_shift(img, 0, torch.Generator()), img)
 
 
 def test_lr_schedule_warms_up_then_decays():
