@@ -1880,6 +1880,8 @@ class TrainConfig:
     """hide the wrist view for "place"-phase samples in training (sec. 3.3)"""
     mask_prob: float = 0.5
     """chance that a "place"-phase sample is masked; 1.0 masks them all (see model_batch)"""
+    proprio: str = "gripper"
+    """state the policy sees: 'gripper' (finger opening only) or 'full' (+ ee pose); see policy_state"""
     state_noise: float = 0.2
     """std of Gaussian noise added to the normalised state in training (see model_batch)"""
     image_shift: int = 2
@@ -1912,6 +1914,8 @@ class TrainConfig:
         if not 0.0 < self.mask_prob <= 1.0:
             raise ValueError(f"--mask-prob {self.mask_prob}: a probability in (0, 1]; use "
                              f"--no-mask to switch masking off")
+        if self.proprio not in PROPRIO:
+            raise ValueError(f"--proprio {self.proprio!r}: choose from {', '.join(PROPRIO)}")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"--ema {self.ema}: a decay in [0, 1), e.g. 0.999; 0 = off")
 
@@ -1975,6 +1979,24 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     return ds
 
 
+PROPRIO = ("gripper", "full")
+
+
+def policy_state(state: torch.Tensor, proprio: str) -> torch.Tensor:
+    """(B, 7) normalised state -> what the policy sees: with 'gripper', the ee pose is zeroed.
+
+    Why the default hides the ee pose: in a fixed layout the pose time-stamps the demo, and the
+    policy reads its next action off it instead of off the images. Measured here: a policy fed
+    the full state predicted the expert's chunk from the demo's own state, and a stall from a
+    state 1 cm away with the same images; swapping in the demo state alone fixed the prediction.
+    """
+    if proprio == "full":
+        return state
+    keep = torch.zeros(state.shape[-1], dtype=state.dtype, device=state.device)
+    keep[-1] = 1.0                                                         # the finger opening
+    return state * keep
+
+
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
     """(B, S, S, 3) uint8 -> the same images moved by up to `pad` pixels (edge pixels repeat)."""
     if pad == 0:
@@ -2007,6 +2029,7 @@ def model_batch(batch: dict, instr_tokens: torch.Tensor, cfg: TrainConfig,
     g_dev = generator.device
     state = batch["state"] + cfg.state_noise * torch.randn(batch["state"].shape, generator=generator,
                                                             device=g_dev).cpu()
+    state = policy_state(state, cfg.proprio)
     draw = torch.rand(B, generator=generator, device=g_dev).cpu()
     mask_prob = cfg.mask_prob if cfg.mask else 0.0
     return {"third": random_shift(batch["third"], cfg.image_shift, generator).to(device),
@@ -2184,6 +2207,7 @@ class Policy:
         self.stats = ck["norm"]
         self.image_size = self.cfg.image_size
         self.exec_steps = exec_steps or ck["train_config"]["exec_steps"]
+        self.proprio = ck["train_config"].get("proprio", "full")
         self.mask_at_inference, self.views = mask_at_inference, views
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.queues: list[list[np.ndarray]] = []
@@ -2201,6 +2225,7 @@ class Policy:
         """-> (B, H, 7) actions in robot units (delta m, delta rad, gripper -1/+1)."""
         state = np.stack([np.concatenate([o["ee_pose"], [o["gripper"]]]) for o in obs])
         state = torch.from_numpy(normalise(state, self.stats, "state")).to(self.device)
+        state = policy_state(state, self.proprio)                            # (B, 7)
         tokens = self.tokenizer.encode(instructions).to(self.device)         # (B, L)
         mask = torch.full((len(obs),), self.mask_at_inference, device=self.device)
         a = self.model.sample_actions(self._images(obs, "third"), self._images(obs, "wrist"),

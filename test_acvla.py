@@ -1071,6 +1071,15 @@ def test_train_config_validation():
         acvla.TrainConfig(exec_steps=9, horizon=8)
     with pytest.raises(ValueError, match="mask-prob"):
         acvla.TrainConfig(mask_prob=0.0)
+    with pytest.raises(ValueError, match="proprio"):
+        acvla.TrainConfig(proprio="joints")
+
+
+def test_policy_state_hides_the_pose_only():
+    state = torch.arange(14.0).reshape(2, 7)
+    assert torch.equal(acvla.policy_state(state, "full"), state)
+    seen = acvla.policy_state(state, "gripper")
+    assert torch.equal(seen[:, 6], state[:, 6]) and not seen[:, :6].any()
 
 
 def test_mask_is_drawn_for_place_samples_only():
@@ -1080,7 +1089,7 @@ def test_mask_is_drawn_for_place_samples_only():
              "mask_wrist": torch.arange(B) % 4 == 0}
     tokens = torch.tensor([[2, 3], [4, 0]])
     g = lambda: torch.Generator().manual_seed(0)
-    cfg = lambda **kw: acvla.TrainConfig(state_noise=0.0, image_shift=0, **kw)
+    cfg = lambda **kw: acvla.TrainConfig(state_noise=0.0, image_shift=0, proprio="full", **kw)
     always = acvla.model_batch(batch, tokens, cfg(mask_prob=1.0), g(), "cpu")
     half = acvla.model_batch(batch, tokens, cfg(mask_prob=0.5), g(), "cpu")
     off = acvla.model_batch(batch, tokens, cfg(mask=False), g(), "cpu")
@@ -1089,7 +1098,7 @@ def test_mask_is_drawn_for_place_samples_only():
     assert abs(half["mask_wrist"].sum().item() / batch["mask_wrist"].sum().item() - 0.5) < 0.05
     assert torch.equal(half["mask_wrist"], acvla.model_batch(batch, tokens, cfg(mask_prob=0.5), g(), "cpu")["mask_wrist"])
     assert always["tokens"][:2].tolist() == [[2, 3], [4, 0]] and torch.equal(always["state"], batch["state"])
-    noisy = acvla.model_batch(batch, tokens, acvla.TrainConfig(state_noise=0.2), g(), "cpu")
+    noisy = acvla.model_batch(batch, tokens, acvla.TrainConfig(state_noise=0.2, proprio="full"), g(), "cpu")
     assert abs(noisy["state"].std().item() - 0.2) < 0.01
 
 
