@@ -2016,7 +2016,8 @@ def model_batch(batch: dict, instr_tokens: torch.Tensor, cfg: TrainConfig,
     Why the augmentations: every demo of a task starts from nearly the same layout, so the state
     and the pixels almost time-stamp a trajectory, and a policy trained on them alone learns a
     lookup table: 7 mm off the demonstrated path, its next chunk was garbage (it closed the
-    gripper in mid-air). Noise on the state and small image shifts make it act from what it sees.
+    gripper in mid-air). Noise on the state and small image shifts push it to act from what it
+    sees; on their own they were not enough here, hiding the pose was (policy_state).
 
     A "place"-phase sample has its wrist view hidden with probability cfg.mask_prob. Why not
     always: inference is unchanged (sec. 3.3), so at test time the model sees the wrist view in
