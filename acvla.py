@@ -104,27 +104,6 @@ class AlignConfig:
 
 
 @dataclass
-class DataConfig:
-    """Settings of the training samples and of the mixed sampler (sec. 3.2.2), for the trainer."""
-
-    horizon: int = 8
-    """H: length of the action chunk A_t that one sample supervises (0.4 s at 20 Hz)"""
-    sub_ratio: float = 0.5
-    """r: share of sub-task samples in every mini-batch; 0 = full demos only, 1 = sub-tasks only"""
-    batch_size: int = 32
-    """B: samples per mini-batch"""
-
-    def __post_init__(self):
-        if self.horizon < 1:
-            raise ValueError(f"DataConfig.horizon={self.horizon}: need at least 1 action step")
-        if not 0.0 <= self.sub_ratio <= 1.0:
-            raise ValueError(f"DataConfig.sub_ratio={self.sub_ratio}: a share, between 0 "
-                             f"(full demos only) and 1 (sub-tasks only)")
-        if self.batch_size < 1:
-            raise ValueError(f"DataConfig.batch_size={self.batch_size}: must be >= 1")
-
-
-@dataclass
 class LLMConfig:
     """An OpenAI-compatible chat-completions endpoint (vLLM, llama.cpp server, Ollama, ...)."""
 

@@ -400,7 +400,7 @@ class TaskEnv:
         self._obj_geom = {n: m.body(n).geomadr[0] for n in self._obj_q}
         self.max_steps = self.task.max_steps
         self.steps = 0
-        self._target_pos = HOME.copy()
+        self.ee_target = HOME.copy()   # m, where the actions have steered the end effector so far
         self._target_rpy = np.zeros(3)
 
     # -- reset ------------------------------------------------------------------------------------
@@ -421,9 +421,9 @@ class TaskEnv:
                 z += SHELF_TOP
             yaw = rng.uniform(-0.2, 0.2)
             d.qpos[adr:adr + 7] = [*xy, z + 0.001, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-        self._target_pos = HOME + rng.uniform(-HAND_JITTER, HAND_JITTER, 3)   # ee target
+        self.ee_target = HOME + rng.uniform(-HAND_JITTER, HAND_JITTER, 3)   # ee target
         self._target_rpy = np.zeros(3)
-        d.mocap_pos[0] = self._target_pos - EE_OFFSET
+        d.mocap_pos[0] = self.ee_target - EE_OFFSET
         d.qpos[self._hand_q:self._hand_q + 3] = d.mocap_pos[0]
         for q in self._fingers:
             d.qpos[q] = FINGER_TRAVEL
@@ -440,13 +440,13 @@ class TaskEnv:
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 7 finite numbers [dx dy dz droll dpitch dyaw grip], got {action!r}")
         m, d = self.model, self.data
-        self._target_pos = np.clip(self._target_pos + np.clip(a[:3], -MAX_DPOS, MAX_DPOS), WORKSPACE_LO, WORKSPACE_HI)
+        self.ee_target = np.clip(self.ee_target + np.clip(a[:3], -MAX_DPOS, MAX_DPOS), WORKSPACE_LO, WORKSPACE_HI)
         self._target_rpy = self._target_rpy + np.clip(a[3:6], -MAX_DROT, MAX_DROT)
         R = rpy_to_mat(self._target_rpy)
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, R.reshape(-1))
         d.mocap_quat[0] = quat
-        hand_start, hand_end = d.mocap_pos[0].copy(), self._target_pos - R @ EE_OFFSET  # ee -> hand
+        hand_start, hand_end = d.mocap_pos[0].copy(), self.ee_target - R @ EE_OFFSET  # ee -> hand
         d.ctrl[0] = 0.0 if a[6] > 0 else FINGER_TRAVEL     # closed target lies past any object
         n_sub = round(CONTROL_DT / PHYSICS_DT)
         for k in range(1, 6):                              # move the weld target in 5 increments
@@ -544,7 +544,7 @@ class ScriptedExpert:
                 roff[1] += 0.025 * (1 if k else -1)               # side along y, clear of the fingers
             over = lambda rec=rec, roff=roff: np.array([*(env.receptacle_pos(rec)[:2] + roff), self.carry_z])
             drop = lambda rec=rec, roff=roff, z=release_z: np.array([*(env.receptacle_pos(rec)[:2] + roff), z])
-            up = lambda: np.array([*env._target_pos[:2], self.carry_z])
+            up = lambda: np.array([*env.ee_target[:2], self.carry_z])
             last = k == n - 1
             legs += [("move", 0, 2 * k, above), ("move", 0, 2 * k, grasp),
                      ("hold", 1, 2 * k, (int(rng.integers(6, 9)), GRIPPER_CLOSE)),
@@ -569,7 +569,7 @@ class ScriptedExpert:
                     break
                 self.hold, self.i = 0, self.i + 1
                 continue
-            err = payload() - self.env._target_pos
+            err = payload() - self.env.ee_target
             dist = np.linalg.norm(err)
             if dist < 1e-3:                                  # reached: next leg
                 self.i += 1

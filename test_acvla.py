@@ -693,8 +693,6 @@ def test_data_sampler_refuses_an_empty_pool():
         acvla.MixedSampler(np.arange(5), np.zeros(0, np.int64), 4, 0.5, np.random.default_rng(0))
     assert len(acvla.MixedSampler(np.arange(5), np.zeros(0, np.int64), 4, 0.0,
                                   np.random.default_rng(0)).next_batch()) == 4
-    with pytest.raises(ValueError, match="sub_ratio"):
-        acvla.DataConfig(sub_ratio=1.5)
 
 
 # ---- CLI, as a user runs it --------------------------------------------------------------------
