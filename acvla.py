@@ -45,7 +45,7 @@ import time
 import urllib.error
 import urllib.request
 import warnings
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -1734,10 +1734,12 @@ class VLAPolicy(nn.Module):
     @torch.inference_mode()
     def sample_actions(self, third, wrist, state, tokens, mask_wrist=None,
                        generator: torch.Generator | None = None,
-                       num_steps: int | None = None) -> torch.Tensor:
+                       num_steps: int | None = None, attn_out: list | None = None) -> torch.Tensor:
         """K-step Euler from noise at tau = 0 to tau = 1 (eq. 4) -> actions (B, H, D).
 
-        The prefix is encoded once; only the DiT head runs K times.
+        The prefix is encoded once; only the DiT head runs K times. attn_out: a list that gets,
+        per Euler step, the head's attention weight on each key (B, Np+H), averaged over layers,
+        heads and action queries (the paper averages DiT maps over layers, Sec. 3.3).
         """
         K = num_steps or self.cfg.num_euler_steps
         B, dev = tokens.shape[0], tokens.device
@@ -1750,7 +1752,11 @@ class VLAPolicy(nn.Module):
         tau = (torch.arange(K, device=dev, dtype=x.dtype) / K).repeat_interleave(B)  # (K*B,)
         cond = self.time_conditioning(tau).view(K, B, -1)  # (K, B, depth*6*Ch + 2*Ch)
         for k in range(K):
-            x = x + (1.0 / K) * self.head_forward(prefix, x, cond[k])  # (B, H, D)  eq. 4
+            v = self.head_forward(prefix, x, cond[k], return_attn=attn_out is not None)
+            if attn_out is not None:
+                v, attn = v
+                attn_out.append(torch.stack(attn).mean(dim=(0, 2, 3)))  # (B, Np+H)
+            x = x + (1.0 / K) * v  # (B, H, D)  eq. 4
         return x
 
     # -- attention analysis: where does the action head look? -----------------------------------
@@ -1863,8 +1869,8 @@ class TrainConfig:
     """state the policy sees: 'gripper' (finger opening only) or 'full' (+ ee pose); see policy_state"""
     state_noise: float = 0.2
     """std of Gaussian noise added to the normalised state in training (see model_batch)"""
-    image_shift: int = 2
-    """random shift of each training image by up to this many pixels (0 = off)"""
+    image_shift: int = 0
+    """random shift of each training image by up to this many pixels (0 = off; see model_batch)"""
     horizon: int = 8
     """H, actions per predicted chunk"""
     exec_steps: int = 4
@@ -1945,6 +1951,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
         sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, cfg.episodes, cfg.image_size,
                                  cfg.seed, log=log)
     demos = sim_tasks.load_demo_dir(folder)
+    noise = demos[0]["meta"].get("action_noise", 0.0) if demos else sim_tasks.DEMO_ACTION_NOISE
+    if noise != sim_tasks.DEMO_ACTION_NOISE:
+        warnings.warn(f"{folder}: demos made with action noise {noise} m, the benchmark's is "
+                      f"{sim_tasks.DEMO_ACTION_NOISE} m (sim_tasks.run_expert); delete the folder "
+                      f"to regenerate them, or expect other numbers than README's")
     if demos and demos[0]["third"].shape[1] != cfg.image_size:
         raise ValueError(f"{folder} holds {demos[0]['third'].shape[1]} px demos but "
                          f"--image-size is {cfg.image_size}; use another --demos folder")
@@ -1995,8 +2006,11 @@ def model_batch(batch: dict, instr_tokens: torch.Tensor, cfg: TrainConfig,
     Why the augmentations: every demo of a task starts from nearly the same layout, so the state
     and the pixels almost time-stamp a trajectory, and a policy trained on them alone learns a
     lookup table: 7 mm off the demonstrated path, its next chunk was garbage (it closed the
-    gripper in mid-air). Noise on the state and small image shifts push it to act from what it
-    sees; on their own they were not enough here, hiding the pose was (policy_state).
+    gripper in mid-air). Noise on the state pushes it to act from what it sees; on its own that
+    was not enough here, hiding the pose was (policy_state), and the demos' DART perturbations
+    (sim_tasks.run_expert) gave it the corrections. Image shifts are off by default: at 64 px one
+    pixel of the third-person view is ~7 mm of table, so a 2 px shift blurs the very offset the
+    grasp needs (In-D 53.8% without vs 49.2% with, 10 episodes per task: noise-level, and faster).
 
     A "place"-phase sample has its wrist view hidden with probability cfg.mask_prob. Why not
     always: inference is unchanged (sec. 3.3), so at test time the model sees the wrist view in
@@ -2187,10 +2201,15 @@ class Policy:
         self.stats = ck["norm"]
         self.image_size = self.cfg.image_size
         self.exec_steps = exec_steps or ck["train_config"]["exec_steps"]
+        if not 1 <= self.exec_steps <= self.cfg.horizon:
+            raise ValueError(f"--exec-steps {self.exec_steps}: between 1 and the horizon "
+                             f"{self.cfg.horizon}")
         self.proprio = ck["train_config"].get("proprio", "full")
         self.mask_at_inference, self.views = mask_at_inference, views
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.queues: list[list[np.ndarray]] = []
+        self.attention_log: list[dict] | None = None
+        """set to a list to record, per place-phase chunk, the attention per token of each group"""
 
     def reset(self, n: int = 1) -> None:
         self.queues = [[] for _ in range(n)]
@@ -2208,11 +2227,25 @@ class Policy:
         state = policy_state(state, self.proprio)                            # (B, 7)
         tokens = self.tokenizer.encode(instructions).to(self.device)         # (B, L)
         mask = torch.full((len(obs),), self.mask_at_inference, device=self.device)
+        attn = [] if self.attention_log is not None else None
         a = self.model.sample_actions(self._images(obs, "third"), self._images(obs, "wrist"),
-                                      state, tokens, mask, self.generator)   # (B, H, 7)
+                                      state, tokens, mask, self.generator, attn_out=attn)  # (B,H,7)
+        if attn:
+            self._log_attention(torch.stack(attn).mean(0), tokens.shape[1], obs)
         a = unnormalise(a.float().cpu().numpy(), self.stats, "action")
         a[..., GRIPPER_DIM] = np.where(a[..., GRIPPER_DIM] > 0, 1.0, -1.0)
         return a
+
+    def _log_attention(self, w: torch.Tensor, num_words: int, obs: list[dict]) -> None:
+        """w (B, Np+H) head attention per key -> attention_log, for samples whose fingers are
+        closed (the place phase, by the mask's state condition). Per token of a group = the
+        group's mass / its attendable keys (a masked key gets exactly 0)."""
+        closed = AlignConfig.opening_threshold
+        for i, o in enumerate(obs):
+            if o["gripper"] < closed:
+                self.attention_log.append({
+                    g: float(w[i, sl].sum() / max(int((w[i, sl] > 0).sum()), 1))
+                    for g, sl in self.model.token_groups(num_words).items()})
 
     def act_batch(self, obs: list[dict], instructions: list[str]) -> np.ndarray:
         """One action per parallel episode, (B, 7); re-plans those whose queue ran out."""
@@ -2251,8 +2284,9 @@ def chance_level(suite: str) -> float:
 
 
 def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
-            parallel: int = 10) -> list[bool]:
-    """Success of one episode per seed. `parallel` episodes are stepped in lockstep, each with its
+            parallel: int = 10) -> list[tuple[str, int]]:
+    """One episode per seed -> TaskEnv.outcome(): ('success' / 'no grasp' / ..., index of the
+    first unfinished pick-and-place). `parallel` episodes are stepped in lockstep, each with its
     own env and action queue, so the policy runs batched (one forward pass for all of them)."""
     import sim_tasks
     envs = [sim_tasks.TaskEnv(task_id, image_size) for _ in range(min(parallel, len(seeds)))]
@@ -2261,19 +2295,18 @@ def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
         group = list(zip(envs, seeds[g:g + len(envs)]))
         obs = [env.reset(s) for env, s in group]
         live = list(range(len(group)))
-        ok = [False] * len(group)
         policy.reset(len(group))
         instr = group[0][0].task.instruction
         while live:
             actions = policy.act_batch([obs[i] for i in live], [instr] * len(live))
             keep, queues = [], []
             for i, a, q in zip(live, actions, policy.queues):
-                obs[i], ok[i], done = group[i][0].step(a)
+                obs[i], _, done = group[i][0].step(a)
                 if not done:
                     keep.append(i)
                     queues.append(q)
             live, policy.queues = keep, queues
-        results += ok
+        results += [env.outcome() for env, _ in group]
     for env in envs:
         env.close()
     return results
@@ -2288,23 +2321,30 @@ def evaluate(policy: Policy, suites=None, episodes: int = 10, seeds=(0,), log=pr
     t0, n_done = time.time(), 0
     n_total = sum(len(sim_tasks.TASKS[s]) for s in suites) * episodes * len(seeds)
     for suite in suites:
-        per_seed, per_task = [], {}
+        per_seed, per_task, failures = [], {}, {}
         for seed in seeds:
             wins = []
             for task in sim_tasks.TASKS[suite]:
                 # evaluation seeds never overlap demo seeds (those are < 10^7)
                 ep_seeds = [10_000_000 + 100_000 * seed + 1000 * task.index + i for i in range(episodes)]
-                ok = rollout(policy, task.id, ep_seeds, policy.image_size)
+                outcomes = rollout(policy, task.id, ep_seeds, policy.image_size)
+                for o, k in outcomes:    # e.g. "no grasp", or "no grasp #2" in a two-object task
+                    why = o if k == 0 else f"{o} #{k + 1}"
+                    failures[why] = failures.get(why, 0) + (o != "success")
+                ok = [o == "success" for o, _ in outcomes]
                 per_task.setdefault(task.id, []).extend(ok)
                 wins += ok
                 n_done += len(ok)
             per_seed.append(float(np.mean(wins)))
         rate = float(np.mean(per_seed))
         res["suites"][suite] = {"success": rate, "per_seed": per_seed, "chance": chance_level(suite),
-                                "per_task": {k: float(np.mean(v)) for k, v in per_task.items()}}
+                                "per_task": {k: float(np.mean(v)) for k, v in per_task.items()},
+                                "failures": {k: v for k, v in failures.items() if v}}
         el = time.time() - t0
+        why = ", ".join(f"{k} {v}" for k, v in res["suites"][suite]["failures"].items())
         log(f"  {suite:12s} {100 * rate:5.1f}%  (chance {100 * chance_level(suite):.0f}%)   "
-            f"[{n_done}/{n_total} episodes, {el:.0f}s, ETA {el / n_done * (n_total - n_done):.0f}s]")
+            f"[{n_done}/{n_total} episodes, {el:.0f}s, ETA {el / n_done * (n_total - n_done):.0f}s]"
+            + (f"  failures: {why}" if why else ""))
     s = res["suites"]
     ind = [s[k]["success"] for k in sim_tasks.TRAIN_SUITES if k in s]
     ood = [s[k]["success"] for k in sim_tasks.OOD_SUITES if k in s]
@@ -2330,6 +2370,249 @@ def format_table(results: dict[str, dict]) -> str:
     lines.append("| chance | " + " | ".join(f"{100 * chance[k]['chance']:.1f}" if k in chance else "-"
                                             for k, _ in TABLE_COLUMNS) + " | |")
     return "\n".join(lines)
+
+
+# ---- Ablation: paper Table 2 (recipe rows), Table 3 (camera views), Figure 5 (attention) ----
+# Every row trains from the same demos for the same steps with the same seeds and is evaluated on
+# the same episodes; only the recipe differs. Finished rows are found on disk and reused, so a run
+# that stops (or is stopped) picks up where it was, and --rows / --seeds add work to a table.
+ABLATION_ROWS = {      # Table 2: row -> (TrainConfig overrides); raw / sub = which samples
+    "raw": dict(sub_ratio=0.0, mask=False),
+    "sub": dict(sub_ratio=1.0, mask=False),
+    "raw+sub": dict(sub_ratio=0.5, mask=False),
+    "raw+mask": dict(sub_ratio=0.0, mask=True),
+    "raw+sub+mask": dict(sub_ratio=0.5, mask=True),
+}
+T_975 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26)  # Student t quantiles, df 1..9
+
+
+def interval95(per_seed: list[float], episodes: int) -> tuple[float, float]:
+    """95% interval of a success rate. Several seeds: Student t over the seed means (seed-to-seed
+    spread is the larger noise). One seed: Wilson score interval over its `episodes` trials."""
+    n = len(per_seed)
+    m = float(np.mean(per_seed))
+    if n >= 2:
+        half = (T_975[n - 2] if n - 2 < len(T_975) else 1.96) * np.std(per_seed, ddof=1) / n ** 0.5
+        return max(0.0, m - half), min(1.0, m + half)
+    z2 = 1.96 ** 2
+    centre = (m + z2 / (2 * episodes)) / (1 + z2 / episodes)
+    half = 1.96 * math.sqrt(m * (1 - m) / episodes + z2 / (4 * episodes ** 2)) / (1 + z2 / episodes)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """A crash mid-write leaves the old file, never half of a new one."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+NOT_RECIPE = ("out", "device", "log_every", "ckpt_every")   # TrainConfig fields that change no result
+
+
+def same_recipe(cfg: TrainConfig, stored: dict | None) -> bool:
+    """Was `stored` (a checkpoint's or eval's train_config) trained exactly as cfg would be?"""
+    mine = {k: v for k, v in asdict(cfg).items() if k not in NOT_RECIPE}
+    return stored is not None and mine == {k: v for k, v in stored.items() if k not in NOT_RECIPE}
+
+
+def finished_checkpoint(cfg: TrainConfig) -> Path | None:
+    """cfg.out/checkpoint.pt if it holds a finished run of this recipe, else None."""
+    path = Path(cfg.out) / "checkpoint.pt"
+    if not path.exists():
+        return None
+    ck = load_checkpoint(path)
+    return path if ck["step"] >= cfg.steps and same_recipe(cfg, ck["train_config"]) else None
+
+
+def cached_eval(path: Path, cfg: TrainConfig, episodes: int, views: str, suites) -> dict | None:
+    """A stored evaluate() result if it was made from this config, views and episode budget."""
+    if not path.exists():
+        return None
+    res = json.loads(path.read_text())
+    same = (same_recipe(cfg, res.get("train_config")) and res.get("episodes_per_seed") == episodes
+            and res.get("views") == views and sorted(res["suites"]) == sorted(suites))
+    return res if same else None
+
+
+def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both", suites=None,
+                          log=print) -> dict:
+    """Train cfg (resuming a partial run, reusing a finished one), then evaluate it once on
+    evaluation seed 0 for every row, so rows are compared on identical episodes."""
+    import sim_tasks
+    suites = tuple(suites or sim_tasks.SUITES)
+    path = Path(cfg.out) / f"eval_{views}.json"
+    res = cached_eval(path, cfg, episodes, views, suites)
+    if res is not None:
+        log(f"{cfg.out}: reusing {path.name}")
+        return res
+    ckpt = finished_checkpoint(cfg) or train(cfg, resume=True, log=log)
+    log(f"evaluating {ckpt} ({views}, {episodes} episodes per task) ...")
+    res = evaluate(load_policy(ckpt, pick_device(cfg.device), views=views), suites, episodes,
+                   seeds=(0,), log=log)
+    res["train_config"] = asdict(cfg)
+    write_json_atomic(path, res)
+    return res
+
+
+def ablation_config(base: TrainConfig, row: str, seed: int, root: Path) -> TrainConfig:
+    return replace(base, **ABLATION_ROWS[row], seed=seed, out=str(root / row / f"seed{seed}"))
+
+
+def summarise_row(per_seed: list[dict]) -> dict:
+    """evaluate() results of one row, one per seed -> means, per-seed values, 95% intervals."""
+    import sim_tasks
+    out = {}
+    for key, suites in (("in_d", sim_tasks.TRAIN_SUITES), ("spatial_ood", ("spatial_ood",)),
+                        ("goal_ood", ("goal_ood",)), ("ood", sim_tasks.OOD_SUITES)):
+        vals = [float(np.mean([r["suites"][s]["success"] for s in suites])) for r in per_seed]
+        n = per_seed[0]["episodes_per_seed"] * sum(len(sim_tasks.TASKS[s]) for s in suites)
+        out[key] = {"mean": float(np.mean(vals)), "per_seed": vals, "ci95": interval95(vals, n)}
+    return out
+
+
+def ablation_claims(rows: dict[str, dict]) -> list[tuple[str, bool, str]]:
+    """The paper's Table 2 claims, checked on the measured rows: (claim, holds, the numbers)."""
+    def m(row, key):
+        return 100 * rows[row][key]["mean"]
+
+    claims = []
+    if {"raw", "raw+sub+mask"} <= rows.keys():
+        gain = m("raw+sub+mask", "ood") - m("raw", "ood")
+        claims.append(("raw+sub+mask beats raw on OOD by >= 20 points", gain >= 20,
+                       f"{m('raw+sub+mask', 'ood'):.1f} vs {m('raw', 'ood'):.1f} ({gain:+.1f})"))
+        d_ind = m("raw+sub+mask", "in_d") - m("raw", "in_d")
+        claims.append(("raw+sub+mask keeps In-D within 3 points of raw", abs(d_ind) <= 3 or d_ind > 0,
+                       f"{m('raw+sub+mask', 'in_d'):.1f} vs {m('raw', 'in_d'):.1f} ({d_ind:+.1f})"))
+        lo_best, hi_raw = rows["raw+sub+mask"]["ood"]["ci95"][0], rows["raw"]["ood"]["ci95"][1]
+        claims.append(("their OOD 95% intervals are apart", lo_best > hi_raw,
+                       f"lower {100 * lo_best:.1f} vs upper {100 * hi_raw:.1f}"))
+    for a, b in (("raw", "raw+mask"), ("raw", "raw+sub"), ("raw+sub", "raw+sub+mask")):
+        if {a, b} <= rows.keys():
+            claims.append((f"OOD: {a} < {b}", m(a, "ood") < m(b, "ood"),
+                           f"{m(a, 'ood'):.1f} vs {m(b, 'ood'):.1f}"))
+    if {"raw", "sub"} <= rows.keys():
+        drop = m("raw", "in_d") - m("sub", "in_d")
+        claims.append(("sub-only collapses In-D (>= 10 points below raw)", drop >= 10,
+                       f"{m('sub', 'in_d'):.1f} vs {m('raw', 'in_d'):.1f}"))
+        claims.append(("OOD: raw < sub", m("raw", "ood") < m("sub", "ood"),
+                       f"{m('raw', 'ood'):.1f} vs {m('sub', 'ood'):.1f}"))
+    return claims
+
+
+def format_ablation(summary: dict) -> str:
+    """ablate's summary -> Markdown: Table 2, its claims, Table 3, the Figure 5 probe."""
+    def cell(s):
+        lo, hi = s["ci95"]
+        return f"{100 * s['mean']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+    yes = lambda b: "x" if b else ""
+    lines = ["Table 2 (success %, mean [95% interval]; seeds " + ", ".join(map(str, summary["seeds"]))
+             + f"; {summary['episodes']} episodes per task and seed)", "",
+             "| Row | Raw | Sub | Mask | In-D | Spatial-OOD | Goal-OOD | OOD mean | per seed In-D / OOD |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row, s in summary["rows"].items():
+        o = ABLATION_ROWS[row]
+        per = "; ".join(f"{100 * i:.0f} / {100 * d:.0f}"
+                        for i, d in zip(s["in_d"]["per_seed"], s["ood"]["per_seed"]))
+        lines.append(f"| {row} | {yes(o['sub_ratio'] < 1)} | {yes(o['sub_ratio'] > 0)} | "
+                     f"{yes(o['mask'])} | {cell(s['in_d'])} | {cell(s['spatial_ood'])} | "
+                     f"{cell(s['goal_ood'])} | {cell(s['ood'])} | {per} |")
+    if summary["claims"]:
+        lines += ["", "Paper claims, as measured here:", ""]
+        lines += [f"- [{'holds' if ok else 'does not hold'}] {c}: {nums}"
+                  for c, ok, nums in summary["claims"]]
+    if summary.get("views"):
+        lines += ["", "Table 3 (camera views at inference, success %, mean over seeds)", "",
+                  "| Row | Views | Spatial | Goal | Object | Long |", "|---|---|---|---|---|---|"]
+        for row, by_view in summary["views"].items():
+            for view, suites in by_view.items():
+                lines.append(f"| {row} | {view} | " + " | ".join(
+                    f"{100 * suites[k]:.1f}" for k in ("spatial", "goal", "object", "long")) + " |")
+    if summary.get("probe"):
+        lines += ["", "Figure 5 (right): mean attention weight per token of the action tokens, "
+                  "place phase of OOD episodes (x 100)", "",
+                  "| Row | wrist | third-person | text | state | place-phase chunks |",
+                  "|---|---|---|---|---|---|"]
+        for row, p in summary["probe"].items():
+            lines.append(f"| {row} | " + " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS)
+                         + f" | {p['chunks']} |")
+    return "\n".join(lines)
+
+
+def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: int = 10,
+           view_rows=("raw",), probe_episodes: int = 5, root="runs/ablation",
+           results="results", log=print) -> dict:
+    """Train and evaluate every (row, seed) not already on disk, then the view ablation and the
+    attention probe; write results/ablation.json and .md after every finished piece of work."""
+    import sim_tasks
+    unknown = [r for r in rows if r not in ABLATION_ROWS]
+    if unknown:
+        raise ValueError(f"--rows: unknown {', '.join(unknown)}; choose from {', '.join(ABLATION_ROWS)}")
+    root, results = Path(root), Path(results)
+    results.mkdir(parents=True, exist_ok=True)
+    name = "ablation_tiny" if base.tiny else "ablation"
+    summary = {"seeds": list(seeds), "episodes": episodes, "steps": base.steps,
+               "demos": base.demos, "rows": {}, "views": {}, "probe": {}, "claims": []}
+    t0 = time.time()
+
+    def save():
+        summary["wall_s"] = round(time.time() - t0)
+        write_json_atomic(results / f"{name}.json", summary)
+        (results / f"{name}.md").write_text(format_ablation(summary) + "\n")
+
+    per_row: dict[str, list[dict]] = {}
+    for i, (seed, row) in enumerate((s, r) for s in seeds for r in rows):
+        log(f"== ablation {row}, seed {seed} [{i + 1}/{len(rows) * len(seeds)}, "
+            f"{time.time() - t0:.0f}s so far]")
+        per_row.setdefault(row, []).append(
+            trained_and_evaluated(ablation_config(base, row, seed, root), episodes, log=log))
+        summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
+        summary["claims"] = ablation_claims(summary["rows"])
+        save()
+    for row in [r for r in view_rows if r in rows]:
+        by_view = {"both": per_row[row]}
+        for view in ("no_third", "no_wrist"):
+            by_view[view] = [trained_and_evaluated(ablation_config(base, row, s, root), episodes,
+                                                   view, sim_tasks.TRAIN_SUITES, log=log)
+                             for s in seeds]
+        summary["views"][row] = {v: {k: float(np.mean([r["suites"][k]["success"] for r in rs]))
+                                     for k in sim_tasks.TRAIN_SUITES} for v, rs in by_view.items()}
+        save()
+    if probe_episodes:
+        for row in ("raw", "raw+sub+mask"):
+            if row in rows:
+                ckpts = [ablation_config(base, row, s, root).out + "/checkpoint.pt" for s in seeds]
+                summary["probe"][row] = probe_attention(ckpts, sim_tasks.OOD_SUITES,
+                                                        probe_episodes, base.device)
+        save()
+    log(format_ablation(summary))
+    log(f"written to {results / name}.json and .md ({time.time() - t0:.0f}s)")
+    return summary
+
+
+PROBE_GROUPS = ("wrist", "third", "text", "state")
+
+
+def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "cpu") -> dict:
+    """Figure 5 (right): during the place phase (fingers closed, the mask's state condition)
+    of rollouts, the attention weight each key token of a group receives from the action
+    tokens, averaged over DiT layers, heads, action queries, K Euler steps, tokens of the group
+    and place-phase chunks; averaged over the checkpoints (seeds) given."""
+    import sim_tasks
+    sums, chunks = dict.fromkeys(PROBE_GROUPS, 0.0), 0
+    for ckpt in ckpts:
+        policy = load_policy(ckpt, pick_device(device))
+        policy.attention_log = []
+        for suite in suites:
+            for task in sim_tasks.TASKS[suite]:
+                rollout(policy, task.id, [20_000_000 + 1000 * task.index + i for i in range(episodes)],
+                        policy.image_size)
+        for rec in policy.attention_log:
+            chunks += 1
+            for g in PROBE_GROUPS:
+                sums[g] += rec[g]
+    return {**{g: v / max(chunks, 1) for g, v in sums.items()}, "chunks": chunks}
 
 
 # ---- CLI ----
@@ -2511,11 +2794,35 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     import sim_tasks
     policy = load_policy(args.ckpt, pick_device(args.device), mask_at_inference=args.mask_at_inference,
-                         views=args.views, use_ema=not args.no_ema)
+                         views=args.views, use_ema=not args.no_ema, exec_steps=args.exec_steps)
     seeds = [int(s) for s in args.seeds.split(",")]
     res = evaluate(policy, sim_tasks.parse_suites(args.suites), args.episodes, seeds)
     out = Path(args.out) if args.out else Path(args.ckpt).with_name(f"eval_{args.views}.json")
     print_results(Path(args.ckpt).parent.name, res, out)
+    return 0
+
+
+def cmd_ablate(args) -> int:
+    given = {k: v for k, v in (("steps", args.steps), ("demos", args.demos),
+                               ("device", args.device)) if v is not None}
+    base = tiny_train_config(**given) if args.tiny else TrainConfig(**given)
+    root = args.root or ("runs/ablation_tiny" if args.tiny else "runs/ablation")
+    episodes = args.eval_episodes or (2 if args.tiny else 10)
+    ablate(base, [r.strip() for r in args.rows.split(",")], [int(x) for x in args.seeds.split(",")],
+           episodes, [r for r in args.view_rows.split(",") if r], args.probe_episodes, root,
+           args.results or (root if args.tiny else "results"))
+    return 0
+
+
+def cmd_probe(args) -> int:
+    import sim_tasks
+    print(f"attention per token of the action tokens, place phase, suites {args.suites} (x 100)")
+    print("| Checkpoint | " + " | ".join(PROBE_GROUPS) + " | place-phase chunks |")
+    print("|---|" + "---|" * (len(PROBE_GROUPS) + 1))
+    for ckpt in args.ckpt:
+        p = probe_attention([ckpt], sim_tasks.parse_suites(args.suites), args.episodes, args.device)
+        print(f"| {ckpt} | " + " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS)
+              + f" | {p['chunks']} |")
     return 0
 
 
@@ -2591,9 +2898,37 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--views", default="both", choices=VIEWS, help="blank a camera (Table 3)")
     q.add_argument("--mask-at-inference", action="store_true", help="hide the wrist view always")
     q.add_argument("--no-ema", action="store_true", help="raw weights instead of the EMA")
+    q.add_argument("--exec-steps", type=int, default=None,
+                   help="actions executed per chunk before re-planning (default: as trained)")
     q.add_argument("--device", default="auto")
     q.add_argument("--out", default=None, help="JSON path (default next to the checkpoint)")
     q.set_defaults(func=cmd_eval)
+
+    q = sub.add_parser("ablate", help="paper Tables 2-3 and Figure 5: train and evaluate every "
+                       "recipe row with the same data, steps and episodes (resumable)")
+    q.add_argument("--tiny", action="store_true", help="tiny rows, a smoke run of the whole table")
+    q.add_argument("--rows", default=",".join(ABLATION_ROWS), help="comma list of rows")
+    q.add_argument("--seeds", default="0", help="comma list of training seeds")
+    q.add_argument("--eval-episodes", type=int, default=None,
+                   help="episodes per task and seed (default 10, tiny 2)")
+    q.add_argument("--steps", type=int, default=None, help="training steps of every row")
+    q.add_argument("--demos", default=None, help="demo folder shared by every row")
+    q.add_argument("--view-rows", default="raw", help="rows also evaluated without each camera "
+                   "(Table 3); empty for none")
+    q.add_argument("--probe-episodes", type=int, default=5,
+                   help="OOD episodes per task for the attention probe; 0 = skip")
+    q.add_argument("--root", default=None, help="run folders (default runs/ablation[_tiny])")
+    q.add_argument("--results", default=None, help="where ablation.json/.md go (default results/)")
+    q.add_argument("--device", default=None)
+    q.set_defaults(func=cmd_ablate)
+
+    q = sub.add_parser("probe", help="attention per token on wrist / third-person / text "
+                       "during the place phase (paper Figure 5, right)")
+    q.add_argument("--ckpt", action="append", required=True, help="repeat to compare checkpoints")
+    q.add_argument("--suites", default="ood", help="comma list, or all / train / ood")
+    q.add_argument("--episodes", type=int, default=5, help="per task")
+    q.add_argument("--device", default="cpu")
+    q.set_defaults(func=cmd_probe)
 
     q = sub.add_parser("bench", help="ms per action chunk and training samples/s")
     q.add_argument("--tiny", action="store_true")

@@ -79,6 +79,10 @@ RECEPTACLES = {
     "tray":   ("in", 0.048, (0.25, 0.25, 0.3, 1)),
     "basket": ("in", 0.052, (0.65, 0.45, 0.2, 1)),
 }
+OUTCOMES = ("success", "no grasp", "wrong object", "wrong receptacle", "still held", "dropped")
+DEMO_ACTION_NOISE = 0.006  # m, std of the expert's executed-motion perturbation in demos (run_expert)
+NOISE_FADE = 0.03         # m from a waypoint over which that perturbation fades to zero
+LIFTED = 0.03             # m above its resting height: the object counts as picked up
 SHELF_HALF = (0.045, 0.045, 0.02)   # the wooden shelf: a landmark objects can stand on
 
 
@@ -431,6 +435,8 @@ class TaskEnv:
         mujoco.mj_forward(m, d)
         mujoco.mj_step(m, d, nstep=25)                     # let objects settle onto the table
         self.steps = 0
+        self._rest_z = {n: d.body(n).xpos[2] for n in self._obj_q}
+        self._max_lift = dict.fromkeys(self._obj_q, 0.0)
         return self.observe()
 
     # -- step -------------------------------------------------------------------------------------
@@ -453,6 +459,8 @@ class TaskEnv:
             d.mocap_pos[0] = hand_start + (hand_end - hand_start) * k / 5
             mujoco.mj_step(m, d, nstep=n_sub // 5)
         self.steps += 1
+        for n, z0 in self._rest_z.items():               # for outcome(): what was picked up
+            self._max_lift[n] = max(self._max_lift[n], d.body(n).xpos[2] - z0)
         success = self.success()
         return self.observe(), success, success or self.steps >= self.max_steps
 
@@ -500,6 +508,27 @@ class TaskEnv:
     def success(self) -> bool:
         return all(self.in_receptacle(o, r) for o, r in self.task.steps)
 
+    def outcome(self) -> tuple[str, int]:
+        """Why the episode stands where it does: (one of OUTCOMES, index of the first unfinished
+        pick-and-place). 'no grasp': the object to move now was never lifted and nothing else was;
+        'wrong object': another object was lifted instead; 'wrong receptacle': it rests in another
+        receptacle; 'still held': it is in the fingers at the end; 'dropped': it was lifted but
+        rests in no receptacle."""
+        for k, (obj, rec) in enumerate(self.task.steps):
+            if self.in_receptacle(obj, rec):
+                continue
+            done = {o for o, _ in self.task.steps[:k]}
+            if self._max_lift[obj] < LIFTED:
+                others = [o for o in self._obj_q if o != obj and o not in done]
+                return ("wrong object" if any(self._max_lift[o] >= LIFTED for o in others)
+                        else "no grasp"), k
+            elsewhere = any(self.in_receptacle(obj, r) for r, it in self.items.items()
+                            if it.kind == "receptacle" and r != rec)
+            if elsewhere:
+                return "wrong receptacle", k
+            return ("still held" if self.touching_fingers(obj) else "dropped"), k
+        return "success", len(self.task.steps)
+
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised so far (name -> count); empty when the physics is healthy."""
         return {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(self.data.warning) if w.number}
@@ -528,6 +557,7 @@ class ScriptedExpert:
         self.hold = 0
         self.grip = GRIPPER_OPEN
         self.phase, self.subtask = 0, 0
+        self.goal_dist = 0.0                                   # m to the current waypoint; 0 in holds
 
     def _make_plan(self):
         """A list of (kind, phase, subtask, payload) legs: ('move', goal-fn) or ('hold', n, grip)."""
@@ -562,6 +592,7 @@ class ScriptedExpert:
         action = np.zeros(7)
         while not self.done:
             kind, self.phase, self.subtask, payload = self.plan[self.i]
+            self.goal_dist = 0.0
             if kind == "hold":
                 n, self.grip = payload
                 if self.hold < n:
@@ -570,7 +601,7 @@ class ScriptedExpert:
                 self.hold, self.i = 0, self.i + 1
                 continue
             err = payload() - self.env.ee_target
-            dist = np.linalg.norm(err)
+            dist = self.goal_dist = float(np.linalg.norm(err))
             if dist < 1e-3:                                  # reached: next leg
                 self.i += 1
                 if self.i < len(self.plan) and self.plan[self.i][0] == "move" and self.plan[self.i][3] is payload:
@@ -583,10 +614,17 @@ class ScriptedExpert:
         return action
 
 
-def run_expert(env: TaskEnv, seed: int, record: bool = True) -> dict:
-    """One expert episode. Returns the episode dict of the demo format (see save_demo)."""
+def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float = 0.0) -> dict:
+    """One expert episode. Returns the episode dict of the demo format (see save_demo).
+
+    action_noise (m, std per axis and step): DART-style (Laskey et al. 2017) perturbation of the
+    EXECUTED motion; the recorded action stays the expert's own, which reacts to where the hand
+    really is. A scripted expert never errs, so clean demos hold no example of coming back to the
+    path, and a policy that is 1-2 cm off (it will be) has never seen what to do. The noise fades
+    within NOISE_FADE of each waypoint so grasps and releases stay exact."""
     obs = env.reset(seed)
     expert = ScriptedExpert(env, np.random.default_rng([seed, 1]))
+    kick = np.random.default_rng([seed, 2])
     keys = ("third", "wrist", "ee_pose", "gripper")
     frames = {k: [] for k in (*keys, "actions", "phase", "subtask")}
     success = False
@@ -600,13 +638,16 @@ def run_expert(env: TaskEnv, seed: int, record: bool = True) -> dict:
         frames["actions"].append(action.astype(np.float32))
         frames["phase"].append(expert.phase)
         frames["subtask"].append(expert.subtask)
-        obs, success, _ = env.step(action)
+        executed = action.copy()
+        if action_noise:
+            executed[:3] += kick.normal(0.0, action_noise, 3) * min(1.0, expert.goal_dist / NOISE_FADE)
+        obs, success, _ = env.step(executed)
     success = env.success()
     ep = {k: np.asarray(v) for k, v in frames.items()}
     ep["meta"] = {"instruction": env.task.instruction, "task": env.task.id, "suite": env.task.suite,
                   "seed": int(seed), "image_size": env.image_size,
                   "subtasks": subtask_instructions(env.task), "phases": list(PHASES),
-                  "success": bool(success)}
+                  "success": bool(success), "action_noise": float(action_noise)}
     return ep
 
 
@@ -690,9 +731,10 @@ def load_demo_dir(folder: str | Path) -> list[dict]:
 
 
 def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, image_size: int = DEFAULT_IMAGE_SIZE,
-                   seed: int = 0, log=print) -> list[dict]:
+                   seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, log=print) -> list[dict]:
     """Expert demos for every task of the suites into `out` (skipping files already there, so an
     interrupted run resumes). Episode seeds are seed*100003 + task offset + i: deterministic.
+    action_noise: see run_expert (DART); the benchmark's demos use DEMO_ACTION_NOISE.
     A failed expert episode is not saved; it is counted and the next seed is tried."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -709,7 +751,7 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
                 ep = load_demo(path)
             else:
                 env = env or TaskEnv(task, image_size)
-                ep = run_expert(env, s)
+                ep = run_expert(env, s, action_noise=action_noise)
                 if not ep["meta"]["success"]:
                     failed, s = failed + 1, s + 1
                     if failed > total // 10 + 5:
@@ -719,6 +761,9 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
             if ep["meta"]["image_size"] != image_size:
                 raise DemoFileError(f"{path}: made at {ep['meta']['image_size']} px, asked for "
                                     f"{image_size}; use another --out folder")
+            if ep["meta"].get("action_noise", 0.0) != action_noise:
+                raise DemoFileError(f"{path}: made with action noise {ep['meta'].get('action_noise', 0.0)}"
+                                    f" m, asked for {action_noise}; use another --out folder")
             entries.append({"file": name, "task": task.id, "suite": task.suite, "seed": s,
                             "instruction": task.instruction, "steps": int(len(ep["actions"])),
                             "success": True})
@@ -801,6 +846,8 @@ def main(argv=None) -> int:
     s.add_argument("--episodes", type=int, default=20, help="per task")
     s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE,
+                   help="m, DART perturbation of the executed motion (0 = clean demos)")
     s = sub.add_parser("render", help="save both camera views of a task as PNG")
     s.add_argument("--task", default="goal/0")
     s.add_argument("--out", default="scene.png")
@@ -824,7 +871,8 @@ def main(argv=None) -> int:
                     for t in TASKS[s]:
                         print(f"  {t.id:14s} {t.instruction}")
         elif args.cmd == "demos":
-            generate_demos(args.out, parse_suites(args.suites), args.episodes, args.size, args.seed)
+            generate_demos(args.out, parse_suites(args.suites), args.episodes, args.size, args.seed,
+                           args.action_noise)
             print(f"wrote {args.out}/index.json")
         elif args.cmd == "render":
             render_task(args.task, args.out, args.size, args.seed)

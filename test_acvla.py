@@ -106,6 +106,42 @@ def test_sim_random_actions_raise_no_mujoco_warning():
         assert np.all(np.isfinite(env.data.qpos))
 
 
+def test_sim_outcome_names_what_went_wrong():
+    env = sim_tasks.TaskEnv("goal_ood/0", 16)       # red cube -> tray
+    env.reset(3)
+    assert env.outcome() == ("no grasp", 0)
+    assert sim_tasks.run_expert(env, seed=3, record=False)["meta"]["success"]
+    assert env.outcome() == ("success", 1)
+    # the same final scene, judged as other tasks of the goal scene
+    env.task = sim_tasks.get_task("goal/0")          # red cube -> bowl: it is in the tray
+    assert env.outcome() == ("wrong receptacle", 0)
+    env.task = sim_tasks.get_task("goal/1")          # blue cylinder: never lifted, the cube was
+    assert env.outcome() == ("wrong object", 0)
+    long_env = sim_tasks.TaskEnv("long/0", 16)
+    assert sim_tasks.run_expert(long_env, seed=3, record=False)["meta"]["success"]
+    assert long_env.outcome() == ("success", 2)
+
+
+def test_sim_dart_noise_moves_the_hand_not_the_labels(tmp_path):
+    env = sim_tasks.TaskEnv("goal/0", 16)
+    clean = sim_tasks.run_expert(env, seed=5, record=True)
+    noisy = sim_tasks.run_expert(env, seed=5, record=True, action_noise=0.006)
+    again = sim_tasks.run_expert(env, seed=5, record=True, action_noise=0.006)
+    assert noisy["meta"]["success"] and noisy["meta"]["action_noise"] == 0.006
+    assert np.array_equal(noisy["actions"], again["actions"])          # same seed, same demo
+    # the executed path leaves the recorded actions' path: the labels are the expert's reaction
+    moved = np.diff(noisy["ee_pose"][:, :3], axis=0)
+    gap = np.abs(moved - np.clip(noisy["actions"][:-1, :3], -sim_tasks.MAX_DPOS, sim_tasks.MAX_DPOS))
+    assert gap.max() > 0.004 and len(noisy["actions"]) != len(clean["actions"])
+    # ... but not while the fingers close: grasps stay exact
+    grasp = noisy["phase"][:-1] == sim_tasks.PHASES.index("grasp")
+    assert np.abs(moved[grasp]).max() < 0.002
+    sim_tasks.generate_demos(tmp_path, ("goal",), episodes=1, image_size=16, action_noise=0.0,
+                             log=lambda *_: None)
+    with pytest.raises(sim_tasks.DemoFileError, match="action noise"):
+        sim_tasks.generate_demos(tmp_path, ("goal",), episodes=1, image_size=16, log=lambda *_: None)
+
+
 def test_sim_grasp_holds_during_transport():
     env = sim_tasks.TaskEnv("goal/2", 16)           # the tall block, the hardest to hold
     ep = sim_tasks.run_expert(env, seed=11)
@@ -118,7 +154,8 @@ def test_sim_demo_round_trip_and_bad_files(tmp_path):
     entries = sim_tasks.generate_demos(tmp_path, ("object",), episodes=1, image_size=16, log=lambda *_: None)
     assert len(entries) == 3
     eps = sim_tasks.load_demo_dir(tmp_path)
-    ref = sim_tasks.run_expert(sim_tasks.TaskEnv("object/0", 16), entries[0]["seed"])
+    ref = sim_tasks.run_expert(sim_tasks.TaskEnv("object/0", 16), entries[0]["seed"],
+                               action_noise=sim_tasks.DEMO_ACTION_NOISE)
     for key in sim_tasks.DEMO_KEYS:
         assert np.array_equal(eps[0][key], ref[key].astype(sim_tasks.DEMO_KEYS[key])), key
     assert eps[0]["meta"]["subtasks"] == ["pick up the yellow cube", "place the yellow cube in the basket"]
@@ -1153,6 +1190,61 @@ def test_ddp_two_cpu_processes(_train_demos, tmp_path):
     assert "x 2:" in r.stdout                               # both processes took part
     ck = acvla.load_checkpoint(out / "checkpoint.pt")
     assert ck["step"] == 3 and all(torch.isfinite(v).all() for v in ck["model"].values())
+
+
+def test_interval95_wilson_and_student_t():
+    lo, hi = acvla.interval95([0.5], episodes=100)           # Wilson, the textbook case
+    assert abs(lo - 0.4038) < 1e-3 and abs(hi - 0.5962) < 1e-3
+    lo, hi = acvla.interval95([0.0], episodes=10)             # no success is not certainty
+    assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
+    lo, hi = acvla.interval95([0.4, 0.5, 0.6], episodes=10)   # over seeds: t(2) = 4.30
+    assert abs(lo - 0.2517) < 1e-3 and abs(hi - 0.7483) < 1e-3
+
+
+def test_ablation_claims_read_the_numbers():
+    def row(ind, ood, ci):
+        return {"in_d": {"mean": ind, "ci95": (ind - .05, ind + .05)}, "ood": {"mean": ood, "ci95": ci}}
+    rows = {"raw": row(0.9, 0.3, (0.2, 0.4)), "sub": row(0.5, 0.5, (0.4, 0.6)),
+            "raw+sub": row(0.9, 0.45, (0.35, 0.55)), "raw+mask": row(0.88, 0.25, (0.15, 0.35)),
+            "raw+sub+mask": row(0.89, 0.6, (0.5, 0.7))}
+    claims = {c: ok for c, ok, _ in acvla.ablation_claims(rows)}
+    assert claims["raw+sub+mask beats raw on OOD by >= 20 points"]
+    assert claims["raw+sub+mask keeps In-D within 3 points of raw"]
+    assert claims["their OOD 95% intervals are apart"]
+    assert not claims["OOD: raw < raw+mask"]                   # 0.25 < 0.3: reported as failing
+    assert claims["OOD: raw < raw+sub"] and claims["OOD: raw+sub < raw+sub+mask"]
+    assert claims["sub-only collapses In-D (>= 10 points below raw)"]
+    rows["raw+sub+mask"]["ood"]["ci95"] = (0.35, 0.7)          # overlapping intervals
+    assert not {c: ok for c, ok, _ in acvla.ablation_claims(rows)}["their OOD 95% intervals are apart"]
+
+
+def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path):
+    import sim_tasks
+    base = _train_cfg(_train_demos, tmp_path / "unused")
+    logs = []
+    kw = dict(rows=("raw", "raw+sub+mask"), seeds=(0,), episodes=1, view_rows=("raw",),
+              probe_episodes=1, root=tmp_path / "runs", results=tmp_path / "results")
+    summary = acvla.ablate(base, log=logs.append, **kw)
+    assert set(summary["rows"]) == {"raw", "raw+sub+mask"}
+    assert set(summary["views"]["raw"]) == {"both", "no_third", "no_wrist"}
+    assert summary["probe"]["raw"]["chunks"] >= 0
+    md = (tmp_path / "results" / "ablation_tiny.md").read_text()
+    assert "| raw+sub+mask | x | x | x |" in md and "Table 3" in md
+    ck = acvla.load_checkpoint(tmp_path / "runs" / "raw+sub+mask" / "seed0" / "checkpoint.pt")
+    assert ck["train_config"]["sub_ratio"] == 0.5 and ck["train_config"]["mask"]
+    logs.clear()                                             # second call: nothing is redone
+    again = acvla.ablate(base, log=logs.append, **{**kw, "probe_episodes": 0})
+    assert not any(str(l).startswith("training") for l in logs)
+    assert json.loads(json.dumps(again["rows"])) == json.loads(json.dumps(summary["rows"]))
+    # the probe's per-token weights: a masked wrist gets exactly nothing, the rest sums to 1
+    policy = acvla.load_policy(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt",
+                               mask_at_inference=True)
+    policy.attention_log = []
+    obs = sim_tasks.TaskEnv("goal/0", policy.image_size).reset(0)
+    obs["gripper"] = np.float32(0.04)                        # fingers closed: the place phase
+    policy.predict_chunks([obs], ["put the red cube in the bowl"])
+    rec = policy.attention_log[0]
+    assert rec["wrist"] == 0.0 and rec["third"] > 0 and rec["text"] > 0
 
 
 # ==============================================================================================
