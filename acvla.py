@@ -2482,7 +2482,7 @@ def ablation_claims(rows: dict[str, dict]) -> list[tuple[str, bool, str]]:
         claims.append(("raw+sub+mask beats raw on OOD by >= 20 points", gain >= 20,
                        f"{m('raw+sub+mask', 'ood'):.1f} vs {m('raw', 'ood'):.1f} ({gain:+.1f})"))
         d_ind = m("raw+sub+mask", "in_d") - m("raw", "in_d")
-        claims.append(("raw+sub+mask keeps In-D within 3 points of raw", abs(d_ind) <= 3 or d_ind > 0,
+        claims.append(("raw+sub+mask loses at most 3 In-D points to raw", d_ind >= -3,
                        f"{m('raw+sub+mask', 'in_d'):.1f} vs {m('raw', 'in_d'):.1f} ({d_ind:+.1f})"))
         lo_best, hi_raw = rows["raw+sub+mask"]["ood"]["ci95"][0], rows["raw"]["ood"]["ci95"][1]
         claims.append(("their OOD 95% intervals are apart", lo_best > hi_raw,

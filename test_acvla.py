@@ -1209,7 +1209,7 @@ def test_ablation_claims_read_the_numbers():
             "raw+sub+mask": row(0.89, 0.6, (0.5, 0.7))}
     claims = {c: ok for c, ok, _ in acvla.ablation_claims(rows)}
     assert claims["raw+sub+mask beats raw on OOD by >= 20 points"]
-    assert claims["raw+sub+mask keeps In-D within 3 points of raw"]
+    assert claims["raw+sub+mask loses at most 3 In-D points to raw"]
     assert claims["their OOD 95% intervals are apart"]
     assert not claims["OOD: raw < raw+mask"]                   # 0.25 < 0.3: reported as failing
     assert claims["OOD: raw < raw+sub"] and claims["OOD: raw+sub < raw+sub+mask"]
@@ -1218,8 +1218,9 @@ def test_ablation_claims_read_the_numbers():
     assert not {c: ok for c, ok, _ in acvla.ablation_claims(rows)}["their OOD 95% intervals are apart"]
 
 
-def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path):
+def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path, monkeypatch):
     import sim_tasks
+    monkeypatch.setattr(sim_tasks.Task, "max_steps", property(lambda task: 12))  # short episodes
     base = _train_cfg(_train_demos, tmp_path / "unused")
     logs = []
     kw = dict(rows=("raw", "raw+sub+mask"), seeds=(0,), episodes=1, view_rows=("raw",),
@@ -1227,7 +1228,8 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     summary = acvla.ablate(base, log=logs.append, **kw)
     assert set(summary["rows"]) == {"raw", "raw+sub+mask"}
     assert set(summary["views"]["raw"]) == {"both", "no_third", "no_wrist"}
-    assert summary["probe"]["raw"]["chunks"] >= 0
+    assert set(summary["probe"]) == {"raw", "raw+sub+mask"}
+    assert set(summary["probe"]["raw"]) == {*acvla.PROBE_GROUPS, "chunks"}
     md = (tmp_path / "results" / "ablation_tiny.md").read_text()
     assert "| raw+sub+mask | x | x | x |" in md and "Table 3" in md
     ck = acvla.load_checkpoint(tmp_path / "runs" / "raw+sub+mask" / "seed0" / "checkpoint.pt")
