@@ -2506,7 +2506,9 @@ def format_ablation(summary: dict) -> str:
         lo, hi = s["ci95"]
         return f"{100 * s['mean']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
-    yes = lambda b: "x" if b else ""
+    def yes(b):
+        return "x" if b else ""
+
     lines = ["Table 2 (success %, mean [95% interval]; seeds " + ", ".join(map(str, summary["seeds"]))
              + f"; {summary['episodes']} episodes per task and seed)", "",
              "| Row | Raw | Sub | Mask | In-D | Spatial-OOD | Goal-OOD | OOD mean | per seed In-D / OOD |",
