@@ -2329,8 +2329,9 @@ def evaluate(policy: Policy, suites=None, episodes: int = 10, seeds=(0,), log=pr
                 ep_seeds = [10_000_000 + 100_000 * seed + 1000 * task.index + i for i in range(episodes)]
                 outcomes = rollout(policy, task.id, ep_seeds, policy.image_size)
                 for o, k in outcomes:    # e.g. "no grasp", or "no grasp #2" in a two-object task
-                    why = o if k == 0 else f"{o} #{k + 1}"
-                    failures[why] = failures.get(why, 0) + (o != "success")
+                    if o != "success":
+                        why = o if k == 0 else f"{o} #{k + 1}"
+                        failures[why] = failures.get(why, 0) + 1
                 ok = [o == "success" for o, _ in outcomes]
                 per_task.setdefault(task.id, []).extend(ok)
                 wins += ok
@@ -2339,7 +2340,7 @@ def evaluate(policy: Policy, suites=None, episodes: int = 10, seeds=(0,), log=pr
         rate = float(np.mean(per_seed))
         res["suites"][suite] = {"success": rate, "per_seed": per_seed, "chance": chance_level(suite),
                                 "per_task": {k: float(np.mean(v)) for k, v in per_task.items()},
-                                "failures": {k: v for k, v in failures.items() if v}}
+                                "failures": failures}
         el = time.time() - t0
         why = ", ".join(f"{k} {v}" for k, v in res["suites"][suite]["failures"].items())
         log(f"  {suite:12s} {100 * rate:5.1f}%  (chance {100 * chance_level(suite):.0f}%)   "
@@ -2500,6 +2501,36 @@ def ablation_claims(rows: dict[str, dict]) -> list[tuple[str, bool, str]]:
     return claims
 
 
+PROBE_GROUPS = ("wrist", "third", "text", "state")
+
+
+def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "cpu") -> dict:
+    """Figure 5 (right): during the place phase (fingers closed, the mask's state condition)
+    of rollouts, the attention weight each key token of a group receives from the action
+    tokens, averaged over DiT layers, heads, action queries, K Euler steps, tokens of the group
+    and place-phase chunks; averaged over the checkpoints (seeds) given."""
+    import sim_tasks
+    sums, chunks = dict.fromkeys(PROBE_GROUPS, 0.0), 0
+    for ckpt in ckpts:
+        policy = load_policy(ckpt, pick_device(device))
+        policy.attention_log = []
+        for suite in suites:
+            for task in sim_tasks.TASKS[suite]:
+                rollout(policy, task.id, [20_000_000 + 1000 * task.index + i for i in range(episodes)],
+                        policy.image_size)
+        for rec in policy.attention_log:
+            chunks += 1
+            for g in PROBE_GROUPS:
+                sums[g] += rec[g]
+    return {**{g: v / max(chunks, 1) for g, v in sums.items()}, "chunks": chunks}
+
+
+def format_probe_row(name: str, p: dict) -> str:
+    """One probe_attention() result -> a Markdown table row, weights x 100."""
+    cells = " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS)
+    return f"| {name} | {cells} | {p['chunks']} |"
+
+
 def format_ablation(summary: dict) -> str:
     """ablate's summary -> Markdown: Table 2, its claims, Table 3, the Figure 5 probe."""
     def cell(s):
@@ -2536,9 +2567,7 @@ def format_ablation(summary: dict) -> str:
                   "place phase of OOD episodes (x 100)", "",
                   "| Row | wrist | third-person | text | state | place-phase chunks |",
                   "|---|---|---|---|---|---|"]
-        for row, p in summary["probe"].items():
-            lines.append(f"| {row} | " + " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS)
-                         + f" | {p['chunks']} |")
+        lines += [format_probe_row(row, p) for row, p in summary["probe"].items()]
     return "\n".join(lines)
 
 
@@ -2591,30 +2620,6 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
     log(format_ablation(summary))
     log(f"written to {results / name}.json and .md ({time.time() - t0:.0f}s)")
     return summary
-
-
-PROBE_GROUPS = ("wrist", "third", "text", "state")
-
-
-def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "cpu") -> dict:
-    """Figure 5 (right): during the place phase (fingers closed, the mask's state condition)
-    of rollouts, the attention weight each key token of a group receives from the action
-    tokens, averaged over DiT layers, heads, action queries, K Euler steps, tokens of the group
-    and place-phase chunks; averaged over the checkpoints (seeds) given."""
-    import sim_tasks
-    sums, chunks = dict.fromkeys(PROBE_GROUPS, 0.0), 0
-    for ckpt in ckpts:
-        policy = load_policy(ckpt, pick_device(device))
-        policy.attention_log = []
-        for suite in suites:
-            for task in sim_tasks.TASKS[suite]:
-                rollout(policy, task.id, [20_000_000 + 1000 * task.index + i for i in range(episodes)],
-                        policy.image_size)
-        for rec in policy.attention_log:
-            chunks += 1
-            for g in PROBE_GROUPS:
-                sums[g] += rec[g]
-    return {**{g: v / max(chunks, 1) for g, v in sums.items()}, "chunks": chunks}
 
 
 # ---- CLI ----
@@ -2772,7 +2777,7 @@ def train_config_from_args(args) -> TrainConfig:
 
 
 def print_results(name: str, res: dict, path: Path) -> None:
-    path.write_text(json.dumps(res, indent=1))
+    write_json_atomic(path, res)
     print(format_table({name: res}))
     means = "".join(f", {k} {100 * res[k]:.1f}" for k in ("in_d", "ood") if res[k] is not None)
     print(f"(success %, {res['episodes_per_seed']} episodes per task x {len(res['seeds'])} "
@@ -2823,8 +2828,7 @@ def cmd_probe(args) -> int:
     print("|---|" + "---|" * (len(PROBE_GROUPS) + 1))
     for ckpt in args.ckpt:
         p = probe_attention([ckpt], sim_tasks.parse_suites(args.suites), args.episodes, args.device)
-        print(f"| {ckpt} | " + " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS)
-              + f" | {p['chunks']} |")
+        print(format_probe_row(ckpt, p))
     return 0
 
 
