@@ -1845,8 +1845,8 @@ class TrainConfig:
     """expert demos per training task, when the folder is generated"""
     image_size: int = 64
     """camera images are S x S pixels"""
-    steps: int = 8000
-    """optimiser steps"""
+    steps: int = 12000
+    """optimiser steps (~18 CPU-minutes; 8000 gave In-D 74.3%, 12000 90.3%, 25 episodes per task)"""
     batch_size: int = 32
     """B, samples per mini-batch (over all processes under torchrun)"""
     lr: float = 3e-4
@@ -1873,8 +1873,10 @@ class TrainConfig:
     """random shift of each training image by up to this many pixels (0 = off; see model_batch)"""
     horizon: int = 8
     """H, actions per predicted chunk"""
-    exec_steps: int = 4
-    """actions of each chunk executed open-loop before re-planning (rollouts)"""
+    exec_steps: int = 2
+    """actions of each chunk executed open-loop before re-planning (rollouts); rollout-only.
+    Re-planning every 2 of 8 steps, not 4, raised In-D 73.1 -> 80.2% on one checkpoint (20
+    episodes per task): each chunk corrects the drift of the last sooner"""
     seed: int = 0
     """seeds demos, init, batches and noise"""
     out: str = "runs/default"
@@ -1913,7 +1915,7 @@ class TrainConfig:
 def tiny_train_config(**overrides) -> TrainConfig:
     """`train --tiny`: every size at once, so the whole recipe runs in ~2 CPU-minutes."""
     small = dict(demos="data/demos_tiny", episodes=6, image_size=32, steps=600, batch_size=32,
-                 warmup=50, ema=0.99, horizon=4, exec_steps=4, out="runs/tiny", log_every=50,
+                 warmup=50, ema=0.99, horizon=4, exec_steps=2, out="runs/tiny", log_every=50,
                  ckpt_every=300, tiny=True)
     return TrainConfig(**{**small, **overrides})
 
@@ -2409,12 +2411,13 @@ def write_json_atomic(path: Path, obj) -> None:
 
 
 NOT_RECIPE = ("out", "device", "log_every", "ckpt_every")   # TrainConfig fields that change no result
+ROLLOUT_ONLY = ("exec_steps",)                              # ... that change rollouts, not weights
 
 
-def same_recipe(cfg: TrainConfig, stored: dict | None) -> bool:
-    """Was `stored` (a checkpoint's or eval's train_config) trained exactly as cfg would be?"""
-    mine = {k: v for k, v in asdict(cfg).items() if k not in NOT_RECIPE}
-    return stored is not None and mine == {k: v for k, v in stored.items() if k not in NOT_RECIPE}
+def same_recipe(cfg: TrainConfig, stored: dict | None, ignore=NOT_RECIPE) -> bool:
+    """Was `stored` (a checkpoint's or eval's train_config) made exactly as cfg would make it?"""
+    mine = {k: v for k, v in asdict(cfg).items() if k not in ignore}
+    return stored is not None and mine == {k: v for k, v in stored.items() if k not in ignore}
 
 
 def finished_checkpoint(cfg: TrainConfig) -> Path | None:
@@ -2423,7 +2426,8 @@ def finished_checkpoint(cfg: TrainConfig) -> Path | None:
     if not path.exists():
         return None
     ck = load_checkpoint(path)
-    return path if ck["step"] >= cfg.steps and same_recipe(cfg, ck["train_config"]) else None
+    same = same_recipe(cfg, ck["train_config"], NOT_RECIPE + ROLLOUT_ONLY)
+    return path if ck["step"] >= cfg.steps and same else None
 
 
 def cached_eval(path: Path, cfg: TrainConfig, episodes: int, views: str, suites) -> dict | None:
@@ -2449,8 +2453,8 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both", 
         return res
     ckpt = finished_checkpoint(cfg) or train(cfg, resume=True, log=log)
     log(f"evaluating {ckpt} ({views}, {episodes} episodes per task) ...")
-    res = evaluate(load_policy(ckpt, pick_device(cfg.device), views=views), suites, episodes,
-                   seeds=(0,), log=log)
+    policy = load_policy(ckpt, pick_device(cfg.device), views=views, exec_steps=cfg.exec_steps)
+    res = evaluate(policy, suites, episodes, seeds=(0,), log=log)
     res["train_config"] = asdict(cfg)
     write_json_atomic(path, res)
     return res
@@ -2504,7 +2508,8 @@ def ablation_claims(rows: dict[str, dict]) -> list[tuple[str, bool, str]]:
 PROBE_GROUPS = ("wrist", "third", "text", "state")
 
 
-def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "cpu") -> dict:
+def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "cpu",
+                    exec_steps: int | None = None) -> dict:
     """Figure 5 (right): during the place phase (fingers closed, the mask's state condition)
     of rollouts, the attention weight each key token of a group receives from the action
     tokens, averaged over DiT layers, heads, action queries, K Euler steps, tokens of the group
@@ -2512,7 +2517,7 @@ def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "
     import sim_tasks
     sums, chunks = dict.fromkeys(PROBE_GROUPS, 0.0), 0
     for ckpt in ckpts:
-        policy = load_policy(ckpt, pick_device(device))
+        policy = load_policy(ckpt, pick_device(device), exec_steps=exec_steps)
         policy.attention_log = []
         for suite in suites:
             for task in sim_tasks.TASKS[suite]:
@@ -2614,8 +2619,8 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         for row in ("raw", "raw+sub+mask"):
             if row in rows:
                 ckpts = [ablation_config(base, row, s, root).out + "/checkpoint.pt" for s in seeds]
-                summary["probe"][row] = probe_attention(ckpts, sim_tasks.OOD_SUITES,
-                                                        probe_episodes, base.device)
+                summary["probe"][row] = probe_attention(ckpts, sim_tasks.OOD_SUITES, probe_episodes,
+                                                        base.device, base.exec_steps)
         save()
     log(format_ablation(summary))
     log(f"written to {results / name}.json and .md ({time.time() - t0:.0f}s)")

@@ -16,6 +16,7 @@ import threading
 import time
 import types
 import warnings
+from dataclasses import replace
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
@@ -1238,6 +1239,13 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     again = acvla.ablate(base, log=logs.append, **{**kw, "probe_episodes": 0})
     assert not any(str(l).startswith("training") for l in logs)
     assert json.loads(json.dumps(again["rows"])) == json.loads(json.dumps(summary["rows"]))
+    logs.clear()                         # another re-planning interval: re-evaluated, not retrained
+    acvla.ablate(replace(base, exec_steps=1), log=logs.append, **{**kw, "rows": ("raw",),
+                                                                  "view_rows": (), "probe_episodes": 0})
+    assert not any(str(l).startswith("training") for l in logs)
+    assert any(str(l).startswith("evaluating") for l in logs)
+    stored = json.loads((tmp_path / "runs" / "raw" / "seed0" / "eval_both.json").read_text())
+    assert stored["train_config"]["exec_steps"] == 1
     # the probe's per-token weights: a masked wrist gets exactly nothing, the rest sums to 1
     policy = acvla.load_policy(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt",
                                mask_at_inference=True)
