@@ -2319,7 +2319,8 @@ def evaluate(policy: Policy, suites=None, episodes: int = 10, seeds=(0,), log=pr
     import sim_tasks
     suites = suites or sim_tasks.SUITES
     res = {"episodes_per_seed": episodes, "seeds": list(seeds), "views": policy.views,
-           "mask_at_inference": policy.mask_at_inference, "suites": {}}
+           "mask_at_inference": policy.mask_at_inference, "exec_steps": policy.exec_steps,
+           "suites": {}}
     t0, n_done = time.time(), 0
     n_total = sum(len(sim_tasks.TASKS[s]) for s in suites) * episodes * len(seeds)
     for suite in suites:
@@ -2809,6 +2810,7 @@ def cmd_eval(args) -> int:
                          views=args.views, use_ema=not args.no_ema, exec_steps=args.exec_steps)
     seeds = [int(s) for s in args.seeds.split(",")]
     res = evaluate(policy, sim_tasks.parse_suites(args.suites), args.episodes, seeds)
+    res["ckpt"] = str(args.ckpt)
     out = Path(args.out) if args.out else Path(args.ckpt).with_name(f"eval_{args.views}.json")
     print_results(Path(args.ckpt).parent.name, res, out)
     return 0
