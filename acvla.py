@@ -1874,9 +1874,9 @@ class TrainConfig:
     horizon: int = 8
     """H, actions per predicted chunk"""
     exec_steps: int = 2
-    """actions of each chunk executed open-loop before re-planning (rollouts); rollout-only.
-    Re-planning every 2 of 8 steps, not 4, raised In-D 73.1 -> 80.2% on one checkpoint (20
-    episodes per task): each chunk corrects the drift of the last sooner"""
+    """actions of each chunk executed open-loop before re-planning (rollouts only): 2 of 8,
+    not 4, lets each chunk correct the drift of the last sooner ("no grasp" 17 -> 7 episodes
+    in the one-object suites on one checkpoint; In-D 73.1 -> 80.2%, within evaluation noise)"""
     seed: int = 0
     """seeds demos, init, batches and noise"""
     out: str = "runs/default"
@@ -2060,6 +2060,17 @@ def load_checkpoint(path: str | Path) -> dict:
     return ck
 
 
+NOT_RECIPE = ("out", "device", "log_every", "ckpt_every")   # TrainConfig fields that change no result
+ROLLOUT_ONLY = ("exec_steps",)                              # ... that change rollouts, not weights
+NOT_WEIGHTS = NOT_RECIPE + ROLLOUT_ONLY   # a resumed or reused checkpoint may differ in these
+
+
+def same_recipe(cfg: TrainConfig, stored: dict | None, ignore=NOT_RECIPE) -> bool:
+    """Was `stored` (a checkpoint's or eval's train_config) made exactly as cfg would make it?"""
+    mine = {k: v for k, v in asdict(cfg).items() if k not in ignore}
+    return stored is not None and mine == {k: v for k, v in stored.items() if k not in ignore}
+
+
 def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool = False,
           stop_at: int | None = None, log=print) -> Path:
     """Train one policy; returns the checkpoint path. Works alone or under torchrun (DDP).
@@ -2098,8 +2109,9 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     start = 0
     if resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
-        if ck["train_config"] != asdict(cfg):
-            changed = [k for k, v in asdict(cfg).items() if ck["train_config"].get(k) != v]
+        if not same_recipe(cfg, ck["train_config"], NOT_WEIGHTS):
+            changed = [k for k, v in asdict(cfg).items() if ck["train_config"].get(k) != v
+                       and k not in NOT_WEIGHTS]
             raise ValueError(f"--resume: {ckpt_path} was trained with other settings "
                              f"({', '.join(changed)}); resume with the same flags")
         model.load_state_dict(ck["model"])
@@ -2411,23 +2423,13 @@ def write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-NOT_RECIPE = ("out", "device", "log_every", "ckpt_every")   # TrainConfig fields that change no result
-ROLLOUT_ONLY = ("exec_steps",)                              # ... that change rollouts, not weights
-
-
-def same_recipe(cfg: TrainConfig, stored: dict | None, ignore=NOT_RECIPE) -> bool:
-    """Was `stored` (a checkpoint's or eval's train_config) made exactly as cfg would make it?"""
-    mine = {k: v for k, v in asdict(cfg).items() if k not in ignore}
-    return stored is not None and mine == {k: v for k, v in stored.items() if k not in ignore}
-
-
 def finished_checkpoint(cfg: TrainConfig) -> Path | None:
     """cfg.out/checkpoint.pt if it holds a finished run of this recipe, else None."""
     path = Path(cfg.out) / "checkpoint.pt"
     if not path.exists():
         return None
     ck = load_checkpoint(path)
-    same = same_recipe(cfg, ck["train_config"], NOT_RECIPE + ROLLOUT_ONLY)
+    same = same_recipe(cfg, ck["train_config"], NOT_WEIGHTS)
     return path if ck["step"] >= cfg.steps and same else None
 
 
