@@ -1238,7 +1238,7 @@ def collate(ds: DemoDataset, rows: np.ndarray) -> dict[str, torch.Tensor]:
 #   * as keys/values: cut by the boolean key mask above in every attention (exact zeros);
 #   * as queries: wrist rows of the trunk still compute outputs, but nothing reads them - no
 #     pooling over prefix tokens, and the head only reads them as (masked) keys;
-#   * through FiLM: the CNNs are conditioned on the instruction only, never on another camera;
+#   * through FiLM: the CNNs are conditioned on the words and the state, never on a camera;
 #   * through normalisation: GroupNorm / LayerNorm act within one image / one token, never
 #     across tokens or samples (no BatchNorm).
 #   The test test_model_wrist_mask_is_exact checks this with torch.equal.
@@ -1463,7 +1463,7 @@ class Block(nn.Module):
 class TextEncoder(nn.Module):
     """Word embeddings + text_depth transformer layers over the words alone.
 
-    Returns the text tokens for the trunk and one pooled instruction vector for FiLM. A learned
+    Returns the text tokens for the trunk and for the FiLM reader (FiLMReader). A learned
     summary token is prepended so that even an all-PAD row has one valid key (no NaN).
     """
 
@@ -1477,8 +1477,8 @@ class TextEncoder(nn.Module):
                                     for _ in range(cfg.text_depth))
         self.max_len = cfg.max_text_len
 
-    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """tokens (B, L) -> text (B, Nt, C), valid (B, Nt) bool, film_vec (B, C)"""
+    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """tokens (B, L) -> text (B, Nt, C), valid (B, Nt) bool"""
         B, L = tokens.shape
         if L > self.max_len:
             raise ValueError(f"{L} words > max_text_len={self.max_len}; raise max_text_len")
@@ -1487,9 +1487,34 @@ class TextEncoder(nn.Module):
         valid = torch.cat([tokens.new_ones(B, 1, dtype=torch.bool), tokens != PAD_ID], 1)  # (B, Nt)
         for blk in self.blocks:
             x = blk(x, valid[:, None, None, :])  # (B, Nt, C)
-        w = valid.unsqueeze(-1).to(x.dtype)  # (B, Nt, 1)
-        film_vec = (x * w).sum(1) / w.sum(1)  # (B, C)  mean over summary + real words
-        return x, valid, film_vec
+        return x, valid
+
+
+class FiLMReader(nn.Module):
+    """The instruction vector that FiLM-conditions the cameras, read from the words by one
+    attention whose query is the proprio state (the finger opening, by default).
+
+    Why not the mean over words: a pooled sentence is one vector per instruction, so a new
+    (object, target) pair is a new vector the CNNs never saw. Measured: a policy conditioned on
+    the mean took "put the red cube in the tray" to the red cube's trained bowl, and did the same
+    with the sub-instruction "place the red cube in the tray", yet followed the trained sentence
+    "put the blue cylinder in the tray" to the tray while holding the red cube. With the query
+    set by the gripper, the open hand can read the object's words and the closed hand the target's.
+    """
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        C, self.heads = cfg.width, cfg.heads
+        self.query = nn.Linear(cfg.state_dim, C)  # its bias is the state-independent query
+        self.norm = nn.LayerNorm(C)
+        self.kv = nn.Linear(C, 2 * C)
+
+    def forward(self, text: torch.Tensor, valid: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """text (B, Nt, C), valid (B, Nt) bool, state (B, Q) -> FiLM input (B, C)"""
+        (q,) = split_heads(self.query(state)[:, None], 1, self.heads)  # (B, nh, 1, hd)
+        k, v = split_heads(self.kv(self.norm(text)), 2, self.heads)  # 2 x (B, nh, Nt, hd)
+        a, _ = attend(q, k, v, valid[:, None, None, :])  # (B, nh, 1, hd)
+        return merge_heads(a)[:, 0]  # (B, C)
 
 
 class SpatialSoftmax(nn.Module):
@@ -1513,7 +1538,7 @@ class SpatialSoftmax(nn.Module):
 
 
 class FiLMCameraEncoder(nn.Module):
-    """Small CNN for one camera; FiLM after every block, conditioned on the instruction only.
+    """Small CNN for one camera; FiLM after every block, conditioned on words and state only.
 
     FiLM (Perez et al. 2018, as in RT-1): gamma, beta = Linear(instruction vector) per block,
     h = relu(GroupNorm(conv(h)) * (1 + gamma) + beta). Without it the network learned the motion
@@ -1626,6 +1651,7 @@ class VLAPolicy(nn.Module):
         self.cfg = cfg
         C, Ch, Ni = cfg.width, cfg.head_width, cfg.image_tokens
         self.text = TextEncoder(cfg)
+        self.film_reader = FiLMReader(cfg)
         self.cam_third, self.cam_wrist = FiLMCameraEncoder(cfg), FiLMCameraEncoder(cfg)
         # view embedding: which camera a token is from, plus which slot (keypoint, pool cell)
         self.view = nn.Parameter(torch.randn(3, 1, C) * 0.02)  # third, wrist, text
@@ -1665,7 +1691,8 @@ class VLAPolicy(nn.Module):
         B, Ni = tokens.shape[0], self.cfg.image_tokens
         if mask_wrist is None:  # never masked at inference unless asked (paper Sec. 3.3)
             mask_wrist = torch.zeros(B, dtype=torch.bool, device=tokens.device)
-        text, text_valid, film_vec = self.text(tokens)  # (B,Nt,C), (B,Nt), (B,C)
+        text, text_valid = self.text(tokens)  # (B, Nt, C), (B, Nt)
+        film_vec = self.film_reader(text, text_valid, state)  # (B, C)
         x = torch.cat([self.cam_third(third, film_vec) + self.slot + self.view[0],  # (B,Ni,C)
                        self.cam_wrist(wrist, film_vec) + self.slot + self.view[1],  # (B,Ni,C)
                        text + self.view[2]], dim=1)  # (B, 2Ni+Nt, C)
@@ -1734,10 +1761,12 @@ class VLAPolicy(nn.Module):
     @torch.inference_mode()
     def sample_actions(self, third, wrist, state, tokens, mask_wrist=None,
                        generator: torch.Generator | None = None,
-                       num_steps: int | None = None, attn_out: list | None = None) -> torch.Tensor:
+                       num_steps: int | None = None, attn_out: list | None = None,
+                       noise: torch.Tensor | None = None) -> torch.Tensor:
         """K-step Euler from noise at tau = 0 to tau = 1 (eq. 4) -> actions (B, H, D).
 
-        The prefix is encoded once; only the DiT head runs K times. attn_out: a list that gets,
+        noise (B, H, D): the starting point x_0, drawn from `generator` when None. The prefix
+        is encoded once; only the DiT head runs K times. attn_out: a list that gets,
         per Euler step, the head's attention weight on each key (B, Np+H), averaged over layers,
         heads and action queries (the paper averages DiT maps over layers, Sec. 3.3).
         """
@@ -1745,8 +1774,12 @@ class VLAPolicy(nn.Module):
         B, dev = tokens.shape[0], tokens.device
         prefix = self.encode_prefix(third, wrist, state, tokens, mask_wrist)
         shape = (B, self.cfg.horizon, self.cfg.action_dim)
-        gen_dev = generator.device if generator is not None else dev
-        x = torch.randn(shape, generator=generator, device=gen_dev).to(prefix.tokens)  # (B,H,D)
+        if noise is None:
+            gen_dev = generator.device if generator is not None else dev
+            noise = torch.randn(shape, generator=generator, device=gen_dev)
+        if noise.shape != shape:
+            raise ValueError(f"noise {tuple(noise.shape)}: expected x_0 of shape {shape}")
+        x = noise.to(prefix.tokens)  # (B, H, D)
         # tau_k = k / K on an exact grid (no drift from summing 1/K); the time conditioning of
         # all K steps in one batched call, since it depends on tau alone
         tau = (torch.arange(K, device=dev, dtype=x.dtype) / K).repeat_interleave(B)  # (K*B,)
@@ -1832,7 +1865,7 @@ def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20,
 # the wrist mask on "place" samples (sec. 3.3) -> AdamW, warmup + cosine -> EMA -> checkpoint.
 # Every random draw comes from generators seeded by (seed, step) or by the seed alone, so a run
 # resumed from a checkpoint continues exactly as if it had never stopped.
-CKPT_FORMAT = "acvla-checkpoint-1"
+CKPT_FORMAT = "acvla-checkpoint-2"   # 2: FiLM reads the words with a state query (FiLMReader)
 
 
 @dataclass
@@ -2056,7 +2089,8 @@ def load_checkpoint(path: str | Path) -> dict:
                          f"be truncated, retrain or resume from an older copy") from None
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
         raise ValueError(f"{path}: not an {CKPT_FORMAT} file (format "
-                         f"{ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
+                         f"{ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r}); "
+                         f"another version of acvla.py wrote it: retrain, or move it away")
     return ck
 
 
@@ -2192,6 +2226,8 @@ class Policy:
     executed open-loop before re-planning. The wrist view is never masked at inference unless
     mask_at_inference; `views` blanks a camera (black frames) for the view ablation (Table 3).
     act() serves one episode (a robot); act_batch() steps parallel episodes with one forward pass.
+    Each episode draws its flow noise from its own generator, seeded by (seed, episode seed), so
+    an episode's actions do not depend on which episodes share its batch or ran before it.
     """
 
     def __init__(self, ck: dict, device="cpu", use_ema: bool = True, exec_steps: int | None = None,
@@ -2220,13 +2256,23 @@ class Policy:
                              f"{self.cfg.horizon}")
         self.proprio = ck["train_config"].get("proprio", "full")
         self.mask_at_inference, self.views = mask_at_inference, views
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.queues: list[list[np.ndarray]] = []
+        self.seed = seed
+        self.queues: list[list[np.ndarray]] = []            # per episode: actions still to execute
+        self.noise: list[torch.Generator] = []               # per episode: its flow-noise generator
         self.attention_log: list[dict] | None = None
         """set to a list to record, per place-phase chunk, the attention per token of each group"""
 
-    def reset(self, n: int = 1) -> None:
-        self.queues = [[] for _ in range(n)]
+    def reset(self, n: int = 1, episode_seeds: list[int] | None = None) -> None:
+        """Start n episodes (episode seeds 0..n-1 unless given): empty queues, fresh noise."""
+        episode_seeds = list(range(n)) if episode_seeds is None else list(episode_seeds)
+        self.queues = [[] for _ in episode_seeds]
+        self.noise = [torch.Generator().manual_seed(int(np.random.SeedSequence(
+            [self.seed, s]).generate_state(1)[0])) for s in episode_seeds]
+
+    def keep(self, rows: list[int]) -> None:
+        """Go on with these episodes only (by position), e.g. once the others are done."""
+        self.queues = [self.queues[i] for i in rows]
+        self.noise = [self.noise[i] for i in rows]
 
     def _images(self, obs: list[dict], key: str) -> torch.Tensor:
         x = torch.from_numpy(np.stack([o[key] for o in obs]))                # (B, S, S, 3)
@@ -2234,8 +2280,13 @@ class Policy:
             x = torch.zeros_like(x)
         return x.to(self.device)
 
-    def predict_chunks(self, obs: list[dict], instructions: list[str]) -> np.ndarray:
-        """-> (B, H, 7) actions in robot units (delta m, delta rad, gripper -1/+1)."""
+    def predict_chunks(self, obs: list[dict], instructions: list[str],
+                       noise: torch.Tensor | None = None) -> np.ndarray:
+        """-> (B, H, 7) actions in robot units (delta m, delta rad, gripper -1/+1).
+        noise (B, H, 7): the flow's starting point x_0 (eq. 4); drawn from `seed` when None."""
+        if noise is None:
+            noise = torch.randn(len(obs), self.cfg.horizon, self.cfg.action_dim,
+                                generator=torch.Generator().manual_seed(self.seed))
         state = np.stack([np.concatenate([o["ee_pose"], [o["gripper"]]]) for o in obs])
         state = torch.from_numpy(normalise(state, self.stats, "state")).to(self.device)
         state = policy_state(state, self.proprio)                            # (B, 7)
@@ -2243,7 +2294,8 @@ class Policy:
         mask = torch.full((len(obs),), self.mask_at_inference, device=self.device)
         attn = [] if self.attention_log is not None else None
         a = self.model.sample_actions(self._images(obs, "third"), self._images(obs, "wrist"),
-                                      state, tokens, mask, self.generator, attn_out=attn)  # (B,H,7)
+                                      state, tokens, mask, noise=noise.to(self.device),
+                                      attn_out=attn)  # (B, H, 7)
         if attn:
             self._log_attention(torch.stack(attn).mean(0), tokens.shape[1], obs)
         a = unnormalise(a.float().cpu().numpy(), self.stats, "action")
@@ -2267,7 +2319,10 @@ class Policy:
             self.reset(len(obs))
         empty = [i for i, q in enumerate(self.queues) if not q]
         if empty:
-            chunks = self.predict_chunks([obs[i] for i in empty], [instructions[i] for i in empty])
+            shape = (self.cfg.horizon, self.cfg.action_dim)
+            noise = torch.stack([torch.randn(shape, generator=self.noise[i]) for i in empty])
+            chunks = self.predict_chunks([obs[i] for i in empty], [instructions[i] for i in empty],
+                                         noise)
             for i, c in zip(empty, chunks):
                 self.queues[i] = list(c[:self.exec_steps])
         return np.stack([q.pop(0) for q in self.queues])
@@ -2309,17 +2364,17 @@ def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
         group = list(zip(envs, seeds[g:g + len(envs)]))
         obs = [env.reset(s) for env, s in group]
         live = list(range(len(group)))
-        policy.reset(len(group))
+        policy.reset(len(group), episode_seeds=[s for _, s in group])
         instr = group[0][0].task.instruction
         while live:
             actions = policy.act_batch([obs[i] for i in live], [instr] * len(live))
-            keep, queues = [], []
-            for i, a, q in zip(live, actions, policy.queues):
+            going = []                               # positions in `live` of unfinished episodes
+            for pos, (i, a) in enumerate(zip(live, actions)):
                 obs[i], _, done = group[i][0].step(a)
                 if not done:
-                    keep.append(i)
-                    queues.append(q)
-            live, policy.queues = keep, queues
+                    going.append(pos)
+            live = [live[p] for p in going]
+            policy.keep(going)
         results += [env.outcome() for env, _ in group]
     for env in envs:
         env.close()
@@ -2434,11 +2489,13 @@ def finished_checkpoint(cfg: TrainConfig) -> Path | None:
 
 
 def cached_eval(path: Path, cfg: TrainConfig, episodes: int, views: str, suites) -> dict | None:
-    """A stored evaluate() result if it was made from this config, views and episode budget."""
+    """A stored evaluate() result if it was made from this config, model format, views and
+    episode budget."""
     if not path.exists():
         return None
     res = json.loads(path.read_text())
-    same = (same_recipe(cfg, res.get("train_config")) and res.get("episodes_per_seed") == episodes
+    same = (same_recipe(cfg, res.get("train_config")) and res.get("format") == CKPT_FORMAT
+            and res.get("episodes_per_seed") == episodes
             and res.get("views") == views and sorted(res["suites"]) == sorted(suites))
     return res if same else None
 
@@ -2458,7 +2515,7 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both", 
     log(f"evaluating {ckpt} ({views}, {episodes} episodes per task) ...")
     policy = load_policy(ckpt, pick_device(cfg.device), views=views, exec_steps=cfg.exec_steps)
     res = evaluate(policy, suites, episodes, seeds=(0,), log=log)
-    res["train_config"] = asdict(cfg)
+    res["train_config"], res["format"] = asdict(cfg), CKPT_FORMAT
     write_json_atomic(path, res)
     return res
 

@@ -855,15 +855,17 @@ def test_model_shapes(size):
 
 
 def test_model_film_puts_the_words_into_the_image_features():
-    """FiLM grounding is live: other words change the camera features, other pixels do not
-    change the FiLM vector (it is the instruction's alone, so no wrist pixel enters through it)."""
+    """FiLM grounding is live: other words change the camera features, and the finger opening
+    changes what is read from the words (the FiLM input takes words and state, never pixels)."""
     cfg = PolicyConfig.tiny()
     model, b = _model_live(cfg), _model_batch(cfg, 2)
     other = torch.flip(b["tokens"], dims=[1])
-    _, _, film_a = model.text(b["tokens"])
-    _, _, film_b = model.text(other)
-    feats = lambda film: model.cam_third(b["third"], film)  # noqa: E731
-    assert not torch.allclose(feats(film_a), feats(film_b))
+    film = lambda tok, state: model.film_reader(*model.text(tok), state)  # noqa: E731
+    feats = lambda f: model.cam_third(b["third"], f)  # noqa: E731
+    assert not torch.allclose(feats(film(b["tokens"], b["state"])), feats(film(other, b["state"])))
+    closed = b["state"].clone()
+    closed[:, -1] += 2.0
+    assert not torch.allclose(film(b["tokens"], b["state"]), film(b["tokens"], closed))
     pre = lambda tok: model.encode_prefix(b["third"], b["wrist"], b["state"], tok).tokens  # noqa
     assert not torch.allclose(pre(b["tokens"]), pre(other))
 
@@ -1079,6 +1081,22 @@ def test_train_resume_continues_exactly(_train_demos, tmp_path):
     assert policy.image_size == 32 and policy.tokenizer.vocab == a["vocab"]
 
 
+def test_policy_noise_is_per_episode(_train_demos, tmp_path):
+    """An episode's actions depend on its own seed, not on which episodes share its batch."""
+    policy = acvla.load_policy(acvla.train(_train_cfg(_train_demos, tmp_path / "run"),
+                                           log=lambda *a, **k: None))
+    obs = [sim_tasks.TaskEnv("goal/0", policy.image_size).reset(s) for s in (0, 1)]
+    instr = sim_tasks.get_task("goal/0").instruction
+
+    def first_actions(observations, seeds):
+        policy.reset(len(seeds), episode_seeds=seeds)
+        return policy.act_batch(observations, [instr] * len(seeds))
+
+    pair, alone = first_actions(obs, [5, 7]), first_actions(obs[1:], [7])
+    assert np.allclose(pair[1], alone[0], atol=1e-5)
+    assert not np.allclose(alone[0], first_actions(obs[1:], [8])[0], atol=1e-3)
+
+
 def test_checkpoint_errors_are_clear(_train_demos, tmp_path):
     ckpt = acvla.train(_train_cfg(_train_demos, tmp_path / "run"), log=lambda *a, **k: None)
     with pytest.raises(ValueError, match="other settings .*sub_ratio"):
@@ -1090,7 +1108,7 @@ def test_checkpoint_errors_are_clear(_train_demos, tmp_path):
         acvla.load_checkpoint(bad)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, other)
-    with pytest.raises(ValueError, match="not an acvla-checkpoint-1 file"):
+    with pytest.raises(ValueError, match=f"not an {acvla.CKPT_FORMAT} file"):
         acvla.load_checkpoint(other)
     with pytest.raises(ValueError, match="no checkpoint at"):
         acvla.load_checkpoint(tmp_path / "missing.pt")
@@ -1666,7 +1684,7 @@ def test_piper_joint_limits():
 
 
 def test_piper_limits_through_the_arm():
-    lim = piper.SafetyLimits(on_violation="raise", max_step_m=0.01)
+    lim = piper.SafetyLimits(on_violation="raise", max_step_m=0.01, feedback_timeout_s=0.5)
     with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
         pose = arm.state().ee_pose
         with pytest.raises(piper.SafetyError, match="position step"):
@@ -1687,7 +1705,7 @@ def test_piper_limits_through_the_arm():
 
 
 def test_piper_rate_limit():
-    with _piper_sim_arm(limits=piper.SafetyLimits(max_rate_hz=20.0)) as (bus, sim, arm, _):
+    with _piper_sim_arm(limits=piper.SafetyLimits(max_rate_hz=20.0, feedback_timeout_s=0.5)) as (bus, sim, arm, _):
         t0 = time.monotonic()
         for _ in range(5):
             arm.set_gripper(0.02)
@@ -1697,7 +1715,7 @@ def test_piper_rate_limit():
 
 
 def test_piper_watchdog_policy_stall_holds_measured_pose():
-    with _piper_sim_arm(limits=piper.SafetyLimits(policy_timeout_s=0.2)) as (bus, sim, arm, _):
+    with _piper_sim_arm(limits=piper.SafetyLimits(policy_timeout_s=0.2, feedback_timeout_s=0.5)) as (bus, sim, arm, _):
         pose = arm.state().ee_pose
         arm.move_to_pose(pose + np.array([0.01, 0, 0, 0, 0, 0]))
         assert _piper_wait(lambda: arm.hold_reason, 2.0)
