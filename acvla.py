@@ -150,11 +150,13 @@ class LLMConfig:
 # The paper asks an LLM for {l_1, ..., l_N}, N chosen by the LLM. Here a decomposer is anything
 # with .decompose(instruction) -> list[str]. Sub-task strings are lowercase and follow one
 # grammar, the one the simulator's ground-truth sub-tasks use:
-#     pick-and-place of X onto Y  ->  "pick up X", "place X' <prep> Y"
+#     pick-and-place of X onto Y  ->  "pick up X", "place it <prep> Y"
 # where X keeps its spatial qualifier ("the black bowl next to the plate": it tells the policy
-# WHICH bowl to grasp) and X' drops it ("the black bowl"): once the bowl is in the gripper its
-# old location no longer identifies it, and naming it would describe a place the arm should not
-# go back to. Any other action (turn on, open, close, push) is one sub-task, pronouns resolved.
+# WHICH bowl to grasp), and the place names the target alone: the object is in the gripper, so
+# naming it says nothing the policy needs, and it ties the place to the object. Measured: with
+# "place the red cube in the tray" a policy took the red cube to the bowl it went to in
+# training; the object's words chose the target, not the target's. Any other action (turn on,
+# open, close, push) is one sub-task, pronouns resolved.
 
 
 class DecomposeWarning(UserWarning):
@@ -247,7 +249,7 @@ class RuleDecomposer:
     cannot parse comes back as the one sub-task [instruction], with a DecomposeWarning.
 
     >>> RuleDecomposer().decompose("pick up the red cube and place it on the plate")
-    ['pick up the red cube', 'place the red cube on the plate']
+    ['pick up the red cube', 'place it on the plate']
     """
 
     name = "rules"
@@ -335,7 +337,7 @@ class RuleDecomposer:
                         and strip_qualifier(last) == strip_qualifier(obj))
                 if not held:
                     new.append(f"pick up {obj}")
-                new.append(f"place {strip_qualifier(obj)} {prep} {target}")
+                new.append(f"place it {prep} {target}")
             return new, objects + [target]
         if verb in _OTHER_VERBS:
             text = self._resolve(" ".join(words), referent)
@@ -355,27 +357,27 @@ LLM_SYSTEM_PROMPT = """\
 You split a robot manipulation instruction into the ordered sub-tasks a robot arm carries out.
 Reply with a JSON array of strings and nothing else: no prose, no code fence.
 Rules:
-- every pick-and-place becomes two sub-tasks: "pick up <object>" then "place <object> <on/in/...> \
+- every pick-and-place becomes two sub-tasks: "pick up <object>" then "place it <on/in/...> \
 <target>";
 - keep a spatial qualifier with the object in the pick sub-task ("pick up the black bowl next to \
-the plate") and leave it out of the place sub-task ("place the black bowl on the plate");
+the plate"); the place sub-task names only the target ("place it on the plate");
 - replace pronouns and bare "inside" by the noun they refer to;
 - any other action (turn on, open, close, push) is one sub-task;
 - between 1 and 8 sub-tasks, lowercase, in the order they are executed."""
 
 LLM_FEW_SHOT = (
     ("pick up the red cube and place it on the plate",
-     ["pick up the red cube", "place the red cube on the plate"]),
+     ["pick up the red cube", "place it on the plate"]),
     ("put both the red cube and the blue cylinder in the tray",
-     ["pick up the red cube", "place the red cube in the tray",
-      "pick up the blue cylinder", "place the blue cylinder in the tray"]),
+     ["pick up the red cube", "place it in the tray",
+      "pick up the blue cylinder", "place it in the tray"]),
     ("pick up the black bowl between the plate and the ramekin and place it on the plate",
      ["pick up the black bowl between the plate and the ramekin",
-      "place the black bowl on the plate"]),
+      "place it on the plate"]),
     ("turn on the stove and put the moka pot on it",
-     ["turn on the stove", "pick up the moka pot", "place the moka pot on the stove"]),
+     ["turn on the stove", "pick up the moka pot", "place it on the stove"]),
     ("put the black bowl in the bottom drawer of the cabinet and close it",
-     ["pick up the black bowl", "place the black bowl in the bottom drawer of the cabinet",
+     ["pick up the black bowl", "place it in the bottom drawer of the cabinet",
       "close the bottom drawer of the cabinet"]),
 )
 

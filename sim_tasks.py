@@ -169,13 +169,13 @@ def _items(scene: str) -> dict[str, Item]:
 
 
 def subtask_instructions(task: Task) -> list[str]:
-    """Ground-truth sub-instructions: ['pick up X', 'place X on Y', ...] (location qualifiers only
-    in the pick, where they say which object; the place names the object by colour and shape)."""
+    """Ground-truth sub-instructions: ['pick up X', 'place it on Y', ...] (location qualifiers only
+    in the pick, where they say which object; the place names only the target)."""
     items, out = _items(task.scene), []
     for obj, rec in task.steps:
         o, r = items[obj], items[rec]
         out += [f"pick up {o.phrase}",
-                f"place the {o.colour} {o.shape} {RECEPTACLES[r.shape][0]} {r.phrase}"]
+                f"place it {RECEPTACLES[r.shape][0]} {r.phrase}"]
     return out
 
 

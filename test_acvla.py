@@ -159,7 +159,7 @@ def test_sim_demo_round_trip_and_bad_files(tmp_path):
                                action_noise=sim_tasks.DEMO_ACTION_NOISE)
     for key in sim_tasks.DEMO_KEYS:
         assert np.array_equal(eps[0][key], ref[key].astype(sim_tasks.DEMO_KEYS[key])), key
-    assert eps[0]["meta"]["subtasks"] == ["pick up the yellow cube", "place the yellow cube in the basket"]
+    assert eps[0]["meta"]["subtasks"] == ["pick up the yellow cube", "place it in the basket"]
     # truncated file
     path = tmp_path / entries[1]["file"]
     path.write_bytes(path.read_bytes()[:200])
@@ -270,10 +270,10 @@ def _data_expert_episode(pairs, rng, image_size=8, hold_grasp=7, hold_place=6, n
     names = [(o, t) for o, _, t, _ in pairs]
     if len(pairs) == 1:
         instruction = f"pick up the {names[0][0]} and place it on the {names[0][1]}"
-        subtasks = [f"pick up the {names[0][0]}", f"place the {names[0][0]} on the {names[0][1]}"]
+        subtasks = [f"pick up the {names[0][0]}", f"place it on the {names[0][1]}"]
     else:
         instruction = f"put both the {names[0][0]} and the {names[1][0]} in the {names[0][1]}"
-        subtasks = [s for o, t in names for s in (f"pick up the {o}", f"place the {o} in the {t}")]
+        subtasks = [s for o, t in names for s in (f"pick up the {o}", f"place it in the {t}")]
     return {"third": rng.integers(0, 256, (T, image_size, image_size, 3), dtype=np.uint8),
             "wrist": rng.integers(0, 256, (T, image_size, image_size, 3), dtype=np.uint8),
             "ee_pose": np.array(rec["pose"], np.float32), "gripper": np.array(rec["open"],
@@ -418,7 +418,7 @@ def test_data_count_mismatch_is_left_out_and_counted():
 
 
 def test_data_bad_demos_get_a_reason_never_lost():
-    subs = ["pick up the red cube", "place the red cube on the plate"]
+    subs = ["pick up the red cube", "place it on the plate"]
     cfg = acvla.AlignConfig(eps=1e-3)
     nan = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
     nan["ee_pose"][7, 1] = np.nan
@@ -468,49 +468,49 @@ def test_data_expert_demos_boundaries_within_two_steps():
 
 _DATA_RULE_TABLE = [
     ("pick up the red cube and place it on the plate",
-     ["pick up the red cube", "place the red cube on the plate"]),
-    ("put the red cube on the plate", ["pick up the red cube", "place the red cube on the plate"]),
+     ["pick up the red cube", "place it on the plate"]),
+    ("put the red cube on the plate", ["pick up the red cube", "place it on the plate"]),
     ("pick up the red cube on the shelf and place it in the bowl",
-     ["pick up the red cube on the shelf", "place the red cube in the bowl"]),
+     ["pick up the red cube on the shelf", "place it in the bowl"]),
     ("put both the red cube and the blue cylinder in the tray",
-     ["pick up the red cube", "place the red cube in the tray", "pick up the blue cylinder",
-      "place the blue cylinder in the tray"]),
+     ["pick up the red cube", "place it in the tray", "pick up the blue cylinder",
+      "place it in the tray"]),
     ("pick up the black bowl between the plate and the ramekin and place it on the plate",
      ["pick up the black bowl between the plate and the ramekin",
-      "place the black bowl on the plate"]),
+      "place it on the plate"]),
     ("put the black bowl between the plate and the ramekin on the plate",
      ["pick up the black bowl between the plate and the ramekin",
-      "place the black bowl on the plate"]),
+      "place it on the plate"]),
     ("pick up the black bowl next to the cookie box and place it on the plate",
-     ["pick up the black bowl next to the cookie box", "place the black bowl on the plate"]),
+     ["pick up the black bowl next to the cookie box", "place it on the plate"]),
     ("pick up the alphabet soup and place it in the basket",
-     ["pick up the alphabet soup", "place the alphabet soup in the basket"]),
+     ["pick up the alphabet soup", "place it in the basket"]),
     ("Pick up the ketchup, then put it in the basket.",
-     ["pick up the ketchup", "place the ketchup in the basket"]),
+     ["pick up the ketchup", "place it in the basket"]),
     ("put the wine bottle on top of the cabinet",
-     ["pick up the wine bottle", "place the wine bottle on top of the cabinet"]),
+     ["pick up the wine bottle", "place it on top of the cabinet"]),
     ("open the middle drawer of the cabinet", ["open the middle drawer of the cabinet"]),
     ("turn on the stove", ["turn on the stove"]),
     ("push the plate to the front of the stove", ["push the plate to the front of the stove"]),
     ("open the top drawer and put the bowl inside",
-     ["open the top drawer", "pick up the bowl", "place the bowl inside the top drawer"]),
+     ["open the top drawer", "pick up the bowl", "place it inside the top drawer"]),
     ("turn on the stove and put the moka pot on it",
-     ["turn on the stove", "pick up the moka pot", "place the moka pot on the stove"]),
+     ["turn on the stove", "pick up the moka pot", "place it on the stove"]),
     ("put the black bowl in the bottom drawer of the cabinet and close it",
-     ["pick up the black bowl", "place the black bowl in the bottom drawer of the cabinet",
+     ["pick up the black bowl", "place it in the bottom drawer of the cabinet",
       "close the bottom drawer of the cabinet"]),
     ("put the white mug on the left plate and put the yellow and white mug on the right plate",
-     ["pick up the white mug", "place the white mug on the left plate",
-      "pick up the yellow and white mug", "place the yellow and white mug on the right plate"]),
+     ["pick up the white mug", "place it on the left plate",
+      "pick up the yellow and white mug", "place it on the right plate"]),
     ("put the white mug on the plate and put the chocolate pudding to the right of the plate",
-     ["pick up the white mug", "place the white mug on the plate", "pick up the chocolate pudding",
-      "place the chocolate pudding to the right of the plate"]),
+     ["pick up the white mug", "place it on the plate", "pick up the chocolate pudding",
+      "place it to the right of the plate"]),
     ("put both moka pots on the stove",
-     ["pick up the first moka pot", "place the first moka pot on the stove",
-      "pick up the second moka pot", "place the second moka pot on the stove"]),
+     ["pick up the first moka pot", "place it on the stove",
+      "pick up the second moka pot", "place it on the stove"]),
     ("stack the black bowl at the front on the black bowl in the middle",
      ["pick up the black bowl at the front",
-      "place the black bowl on the black bowl in the middle"]),
+      "place it on the black bowl in the middle"]),
 ]
 
 
@@ -576,7 +576,7 @@ class _DataLLMServer:
                 if owner.mode == "500":
                     self.send_error(500, "boom")
                     return
-                content = {"good": '["pick up the red cube", "place the red cube on the plate"]',
+                content = {"good": '["pick up the red cube", "place it on the plate"]',
                            "prose": "You should first pick up the red cube, then place it.",
                            "malformed": '["pick up the red cube", "place the',
                            "timeout": "[]"}[owner.mode]
@@ -610,7 +610,7 @@ def test_data_llm_decomposer_against_a_real_http_server(tmp_path):
         llm = acvla.LLMDecomposer(cfg)
         cache = acvla.CachedDecomposer(llm, tmp_path / "subtasks.json")
         instr = "pick up the red cube and place it on the plate"
-        expected = ["pick up the red cube", "place the red cube on the plate"]
+        expected = ["pick up the red cube", "place it on the plate"]
         assert cache.decompose(instr) == expected and server.requests == 1
         sent = server.bodies[-1]
         assert sent["model"] == "tiny-test" and sent["messages"][-1]["content"] == instr
@@ -753,9 +753,8 @@ def test_data_cli_decompose_and_align(tmp_path):
                           "put both the red cube and the blue cylinder in the tray"],
                          cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout) == ["pick up the red cube", "place the red cube in the tray",
-                                      "pick up the blue cylinder",
-                                      "place the blue cylinder in the tray"]
+    assert json.loads(out.stdout) == ["pick up the red cube", "place it in the tray",
+                                      "pick up the blue cylinder", "place it in the tray"]
     demos = _data_expert_demos(3)
     bad = _data_piecewise_demo(range(59), [*range(10, 20), *range(26, 35)])   # a regrasp
     bad["meta"].update(task="synthetic", suite="synthetic", subtasks=demos[0]["meta"]["subtasks"])
