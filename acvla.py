@@ -1501,7 +1501,8 @@ class FiLMReader(nn.Module):
     the mean took "put the red cube in the tray" to the red cube's trained bowl, and did the same
     with the sub-instruction "place the red cube in the tray", yet followed the trained sentence
     "put the blue cylinder in the tray" to the tray while holding the red cube. With the query
-    set by the gripper, the open hand can read the object's words and the closed hand the target's.
+    set by the gripper, the open hand can read the object's words and the closed hand the target's
+    (with target-only place sub-instructions: Goal-OOD 0 -> 67%, 20 episodes per task; README).
     """
 
     def __init__(self, cfg: PolicyConfig):
@@ -1881,7 +1882,7 @@ class TrainConfig:
     image_size: int = 64
     """camera images are S x S pixels"""
     steps: int = 12000
-    """optimiser steps (~18 CPU-minutes; 8000 gave In-D 74.3%, 12000 90.3%, 25 episodes per task)"""
+    """optimiser steps (18-28 CPU-minutes; 8000 gave In-D 74.3%, 12000 90.3%, 25 episodes per task)"""
     batch_size: int = 32
     """B, samples per mini-batch (over all processes under torchrun)"""
     lr: float = 3e-4
