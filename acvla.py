@@ -1882,7 +1882,8 @@ class TrainConfig:
     image_size: int = 64
     """camera images are S x S pixels"""
     steps: int = 12000
-    """optimiser steps (18-28 CPU-minutes; 8000 gave In-D 74.3%, 12000 90.3%, 25 episodes per task)"""
+    """optimiser steps (18-28 CPU-minutes; with the previous model 8000 gave In-D 74.3%, 12000
+    90.3%, 25 episodes per task; README's status table)"""
     batch_size: int = 32
     """B, samples per mini-batch (over all processes under torchrun)"""
     lr: float = 3e-4
@@ -2286,7 +2287,8 @@ class Policy:
     def predict_chunks(self, obs: list[dict], instructions: list[str],
                        noise: torch.Tensor | None = None) -> np.ndarray:
         """-> (B, H, 7) actions in robot units (delta m, delta rad, gripper -1/+1).
-        noise (B, H, 7): the flow's starting point x_0 (eq. 4); drawn from `seed` when None."""
+        noise (B, H, 7): the flow's starting point x_0 (eq. 4); when None, drawn from `seed`
+        alone (the same x_0 at every call; act_batch passes each episode's own draws)."""
         if noise is None:
             noise = torch.randn(len(obs), self.cfg.horizon, self.cfg.action_dim,
                                 generator=torch.Generator().manual_seed(self.seed))

@@ -1290,13 +1290,18 @@ def _piper_wait(predicate, timeout_s=2.0):
         time.sleep(0.005)
 
 
+def _piper_limits(**kw):
+    """SafetyLimits with a generous feedback timeout (a loaded CI machine stalls threads)."""
+    return piper.SafetyLimits(**{"feedback_timeout_s": 0.5, **kw})
+
+
 @contextlib.contextmanager
 def _piper_sim_arm(limits=None, dry_run=False, enable=True, mode=piper.MOVE_P, speed=100, **sim_kw):
     """A SimPiper and a connected PiperArm on one MemoryBus; everything is closed afterwards."""
     bus = piper.MemoryBus()
     sim = piper.SimPiper(bus.open("sim"), **sim_kw).start()
     echoed = []
-    limits = limits or piper.SafetyLimits(feedback_timeout_s=0.5)  # generous: a loaded CI machine stalls threads
+    limits = limits or _piper_limits()
     arm = piper.PiperArm(bus.open("host"), limits, dry_run=dry_run, echo=echoed.append)
     try:
         arm.connect(timeout_s=2.0)
@@ -1683,7 +1688,7 @@ def test_piper_joint_limits():
 
 
 def test_piper_limits_through_the_arm():
-    lim = piper.SafetyLimits(on_violation="raise", max_step_m=0.01, feedback_timeout_s=0.5)
+    lim = _piper_limits(on_violation="raise", max_step_m=0.01)
     with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
         pose = arm.state().ee_pose
         with pytest.raises(piper.SafetyError, match="position step"):
@@ -1704,7 +1709,7 @@ def test_piper_limits_through_the_arm():
 
 
 def test_piper_rate_limit():
-    with _piper_sim_arm(limits=piper.SafetyLimits(max_rate_hz=20.0, feedback_timeout_s=0.5)) as (bus, sim, arm, _):
+    with _piper_sim_arm(limits=_piper_limits(max_rate_hz=20.0)) as (bus, sim, arm, _):
         t0 = time.monotonic()
         for _ in range(5):
             arm.set_gripper(0.02)
@@ -1714,7 +1719,7 @@ def test_piper_rate_limit():
 
 
 def test_piper_watchdog_policy_stall_holds_measured_pose():
-    with _piper_sim_arm(limits=piper.SafetyLimits(policy_timeout_s=0.2, feedback_timeout_s=0.5)) as (bus, sim, arm, _):
+    with _piper_sim_arm(limits=_piper_limits(policy_timeout_s=0.2)) as (bus, sim, arm, _):
         pose = arm.state().ee_pose
         arm.move_to_pose(pose + np.array([0.01, 0, 0, 0, 0, 0]))
         assert _piper_wait(lambda: arm.hold_reason, 2.0)
