@@ -2358,12 +2358,16 @@ def chance_level(suite: str) -> float:
 
 
 def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
-            parallel: int = 10) -> list[tuple[str, int]]:
+            parallel: int = 10, place_instruction: str | None = None,
+            swap_after: int = 10) -> list[tuple[str, int]]:
     """One episode per seed -> TaskEnv.outcome(): ('success' / 'no grasp' / ..., index of the
     first unfinished pick-and-place). `parallel` episodes are stepped in lockstep, each with its
-    own env and action queue, so the policy runs batched (one forward pass for all of them)."""
+    own env and action queue, so the policy runs batched (one forward pass for all of them).
+    With place_instruction, an episode is told it instead of the task's instruction from the
+    moment its fingers have been closed for swap_after steps (the instruction swap, swap_test)."""
     import sim_tasks
     envs = [sim_tasks.TaskEnv(task_id, image_size) for _ in range(min(parallel, len(seeds)))]
+    closed_below = AlignConfig.opening_threshold
     results = []
     for g in range(0, len(seeds), len(envs)):
         group = list(zip(envs, seeds[g:g + len(envs)]))
@@ -2371,11 +2375,16 @@ def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
         live = list(range(len(group)))
         policy.reset(len(group), episode_seeds=[s for _, s in group])
         instr = group[0][0].task.instruction
+        closed_for = [0] * len(group)               # steps with closed fingers; latched once swapped
         while live:
-            actions = policy.act_batch([obs[i] for i in live], [instr] * len(live))
+            told = [place_instruction if place_instruction and closed_for[i] >= swap_after
+                    else instr for i in live]
+            actions = policy.act_batch([obs[i] for i in live], told)
             going = []                               # positions in `live` of unfinished episodes
             for pos, (i, a) in enumerate(zip(live, actions)):
                 obs[i], _, done = group[i][0].step(a)
+                held = closed_for[i] >= swap_after or obs[i]["gripper"] < closed_below
+                closed_for[i] = closed_for[i] + 1 if held else 0
                 if not done:
                     going.append(pos)
             live = [live[p] for p in going]
@@ -2468,7 +2477,8 @@ def interval95(per_seed: list[float], episodes: int) -> tuple[float, float]:
     n = len(per_seed)
     m = float(np.mean(per_seed))
     if n >= 2:
-        half = (T_975[n - 2] if n - 2 < len(T_975) else 1.96) * np.std(per_seed, ddof=1) / n ** 0.5
+        t = T_975[n - 2] if n - 2 < len(T_975) else 1.96
+        half = t * float(np.std(per_seed, ddof=1)) / n ** 0.5  # a float: results go to JSON
         return max(0.0, m - half), min(1.0, m + half)
     z2 = 1.96 ** 2
     centre = (m + z2 / (2 * episodes)) / (1 + z2 / episodes)
@@ -2599,6 +2609,43 @@ def format_probe_row(name: str, p: dict) -> str:
     """One probe_attention() result -> a Markdown table row, weights x 100."""
     cells = " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS)
     return f"| {name} | {cells} | {p['chunks']} |"
+
+
+def trained_place_instruction(task) -> str:
+    """The instruction of the first training task of the same scene that places in this
+    one-step task's receptacle: words the policy was trained to follow for this place."""
+    import sim_tasks
+    if len(task.steps) != 1:
+        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
+    receptacle = task.steps[0][1]
+    for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES):
+        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == receptacle:
+            return t.instruction
+    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in {receptacle}")
+
+
+def swap_test(policy: Policy, suites=("spatial_ood", "goal_ood"), episodes: int = 10,
+              swap_after: int = 10, log=print) -> dict:
+    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
+    its own instruction throughout, and told the trained instruction for its receptacle from
+    the moment the object is held. Success only when swapped means the motion is within reach
+    and the instruction's words steer the place. -> {task id: outcome counts of both}."""
+    import sim_tasks
+    out = {}
+    for task in sim_tasks.all_tasks(suites):
+        seeds = [10_000_000 + 1000 * task.index + i for i in range(episodes)]  # evaluate's seed 0
+        swapped_in = trained_place_instruction(task)
+        counts = {}
+        for name, place in (("own", None), ("swapped", swapped_in)):
+            outcomes = [o for o, _ in rollout(policy, task.id, seeds, policy.image_size,
+                                              place_instruction=place, swap_after=swap_after)]
+            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
+        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
+        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
+        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
+            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
+            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
+    return out
 
 
 def format_ablation(summary: dict) -> str:
@@ -2903,6 +2950,19 @@ def cmd_probe(args) -> int:
     return 0
 
 
+def cmd_swap(args) -> int:
+    import sim_tasks
+    if args.after < 1:
+        raise ValueError(f"--after {args.after}: must be >= 1 step")
+    policy = load_policy(args.ckpt, pick_device(args.device), exec_steps=args.exec_steps)
+    print(f"instruction swap after {args.after} closed steps, {args.episodes} episodes per task")
+    res = swap_test(policy, sim_tasks.parse_suites(args.suites), args.episodes, args.after)
+    if args.out:
+        write_json_atomic(Path(args.out), {"ckpt": str(args.ckpt), "episodes": args.episodes,
+                                           "swap_after": args.after, "tasks": res})
+    return 0
+
+
 def cmd_bench(args) -> int:
     torch.set_num_threads(args.threads or torch.get_num_threads())
     import sim_tasks
@@ -3006,6 +3066,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--episodes", type=int, default=5, help="per task")
     q.add_argument("--device", default="cpu")
     q.set_defaults(func=cmd_probe)
+
+    q = sub.add_parser("swap", help="does the place follow the words? OOD rollouts told, once "
+                       "the object is held, the trained instruction for their receptacle")
+    q.add_argument("--ckpt", required=True)
+    q.add_argument("--suites", default="ood", help="comma list of one-object suites, or ood")
+    q.add_argument("--episodes", type=int, default=10, help="per task")
+    q.add_argument("--after", type=int, default=10, help="swap once the fingers have been closed "
+                   "this many steps (so the grasp has settled)")
+    q.add_argument("--exec-steps", type=int, default=None, help="actions run per chunk")
+    q.add_argument("--out", default=None, help="write the outcome counts as JSON")
+    q.add_argument("--device", default="cpu")
+    q.set_defaults(func=cmd_swap)
 
     q = sub.add_parser("bench", help="ms per action chunk and training samples/s")
     q.add_argument("--tiny", action="store_true")

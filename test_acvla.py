@@ -1217,6 +1217,8 @@ def test_interval95_wilson_and_student_t():
     assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
     lo, hi = acvla.interval95([0.4, 0.5, 0.6], episodes=10)   # over seeds: t(2) = 4.30
     assert abs(lo - 0.2517) < 1e-3 and abs(hi - 0.7483) < 1e-3
+    for per_seed in ([0.5], [0.4, 0.5], [0.4, 0.5, 0.6]):      # plain floats: they go to JSON
+        assert all(type(x) is float for x in acvla.interval95(per_seed, episodes=10))
 
 
 def test_ablation_claims_read_the_numbers():
@@ -1272,6 +1274,47 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     policy.predict_chunks([obs], ["put the red cube in the bowl"])
     rec = policy.attention_log[0]
     assert rec["wrist"] == 0.0 and rec["third"] > 0 and rec["text"] > 0
+
+
+class _ClosingPolicy:
+    """Closes the fingers at once and records, per call, what it was told and the opening."""
+    image_size = 32
+
+    def reset(self, n, episode_seeds=None):
+        self.told = []
+
+    def keep(self, rows):
+        pass
+
+    def act_batch(self, obs, instructions):
+        self.told.append((instructions[0], float(obs[0]["gripper"])))
+        a = np.zeros((len(obs), 7), np.float32)
+        a[:, 6] = sim_tasks.GRIPPER_CLOSE
+        return a
+
+
+def test_rollout_swaps_the_instruction_once_the_fingers_have_stayed_closed():
+    task, place = sim_tasks.TASKS["goal_ood"][0], "put the blue cylinder in the tray"
+    policy = _ClosingPolicy()
+    acvla.rollout(policy, task.id, [0], policy.image_size, place_instruction=place, swap_after=3)
+    told = [words for words, _ in policy.told]
+    first = next(k for k, (_, g) in enumerate(policy.told) if g < acvla.AlignConfig.opening_threshold)
+    assert 0 < first < len(told) - 10
+    assert told[:first + 2] == [task.instruction] * (first + 2)   # closed 1 and 2 steps: own words
+    assert set(told[first + 2:]) == {place}                       # the 3rd closed step on: swapped
+    acvla.rollout(policy, task.id, [0], policy.image_size)        # no place instruction: never
+    assert {words for words, _ in policy.told} == {task.instruction}
+
+
+def test_trained_place_instruction_same_scene_same_receptacle():
+    train = sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES)
+    for task in sim_tasks.all_tasks(sim_tasks.OOD_SUITES):
+        trained = next(t for t in train if t.instruction == acvla.trained_place_instruction(task))
+        assert trained.scene == task.scene and trained.steps[0][1] == task.steps[0][1]
+    assert acvla.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
+        "put the blue cylinder in the tray"
+    with pytest.raises(ValueError, match="one pick-and-place"):
+        acvla.trained_place_instruction(sim_tasks.TASKS["long"][0])
 
 
 # ==============================================================================================
