@@ -3046,7 +3046,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--tiny", action="store_true", help="tiny rows, a smoke run of the whole table")
     q.add_argument("--rows", default=",".join(ABLATION_ROWS), help="comma list of rows")
     q.add_argument("--seeds", default="0", help="comma list of training seeds")
-    q.add_argument("--eval-episodes", type=int, default=None,
+    q.add_argument("--eval-episodes", "--episodes", type=int, default=None,
                    help="episodes per task and seed (default 10, tiny 2)")
     q.add_argument("--steps", type=int, default=None, help="training steps of every row")
     q.add_argument("--demos", default=None, help="demo folder shared by every row")
