@@ -2395,6 +2395,11 @@ def rollout(policy: Policy, task_id: str, seeds: list[int], image_size: int,
     return results
 
 
+def eval_episode_seeds(task, episodes: int, seed: int = 0) -> list[int]:
+    """Episode seeds of one task under evaluation seed `seed`; never a demo seed (< 10^7)."""
+    return [10_000_000 + 100_000 * seed + 1000 * task.index + i for i in range(episodes)]
+
+
 def evaluate(policy: Policy, suites=None, episodes: int = 10, seeds=(0,), log=print) -> dict:
     """Success rates in the paper's Table 1 layout; every task gets `episodes` per seed."""
     import sim_tasks
@@ -2409,9 +2414,8 @@ def evaluate(policy: Policy, suites=None, episodes: int = 10, seeds=(0,), log=pr
         for seed in seeds:
             wins = []
             for task in sim_tasks.TASKS[suite]:
-                # evaluation seeds never overlap demo seeds (those are < 10^7)
-                ep_seeds = [10_000_000 + 100_000 * seed + 1000 * task.index + i for i in range(episodes)]
-                outcomes = rollout(policy, task.id, ep_seeds, policy.image_size)
+                outcomes = rollout(policy, task.id, eval_episode_seeds(task, episodes, seed),
+                                   policy.image_size)
                 for o, k in outcomes:    # e.g. "no grasp", or "no grasp #2" in a two-object task
                     if o != "success":
                         why = o if k == 0 else f"{o} #{k + 1}"
@@ -2611,43 +2615,6 @@ def format_probe_row(name: str, p: dict) -> str:
     return f"| {name} | {cells} | {p['chunks']} |"
 
 
-def trained_place_instruction(task) -> str:
-    """The instruction of the first training task of the same scene that places in this
-    one-step task's receptacle: words the policy was trained to follow for this place."""
-    import sim_tasks
-    if len(task.steps) != 1:
-        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
-    receptacle = task.steps[0][1]
-    for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES):
-        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == receptacle:
-            return t.instruction
-    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in {receptacle}")
-
-
-def swap_test(policy: Policy, suites=("spatial_ood", "goal_ood"), episodes: int = 10,
-              swap_after: int = 10, log=print) -> dict:
-    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
-    its own instruction throughout, and told the trained instruction for its receptacle from
-    the moment the object is held. Success only when swapped means the motion is within reach
-    and the instruction's words steer the place. -> {task id: outcome counts of both}."""
-    import sim_tasks
-    out = {}
-    for task in sim_tasks.all_tasks(suites):
-        seeds = [10_000_000 + 1000 * task.index + i for i in range(episodes)]  # evaluate's seed 0
-        swapped_in = trained_place_instruction(task)
-        counts = {}
-        for name, place in (("own", None), ("swapped", swapped_in)):
-            outcomes = [o for o, _ in rollout(policy, task.id, seeds, policy.image_size,
-                                              place_instruction=place, swap_after=swap_after)]
-            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
-        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
-        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
-        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
-            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
-            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
-    return out
-
-
 def format_ablation(summary: dict) -> str:
     """ablate's summary -> Markdown: Table 2, its claims, Table 3, the Figure 5 probe."""
     def cell(s):
@@ -2737,6 +2704,44 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
     log(format_ablation(summary))
     log(f"written to {results / name}.json and .md ({time.time() - t0:.0f}s)")
     return summary
+
+
+# ---- Analysis: does the place follow the words? (the instruction swap) ----
+def trained_place_instruction(task) -> str:
+    """The instruction of the first training task of the same scene that places in this
+    one-step task's receptacle: words the policy was trained to follow for this place."""
+    import sim_tasks
+    if len(task.steps) != 1:
+        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
+    receptacle = task.steps[0][1]
+    for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES):
+        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == receptacle:
+            return t.instruction
+    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in {receptacle}")
+
+
+def swap_test(policy: Policy, suites=("spatial_ood", "goal_ood"), episodes: int = 10,
+              swap_after: int = 10, log=print) -> dict:
+    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
+    its own instruction throughout, and told the trained instruction for its receptacle from
+    the moment the object is held. Success only when swapped means the motion is within reach
+    and the instruction's words steer the place. -> {task id: outcome counts of both}."""
+    import sim_tasks
+    out = {}
+    for task in sim_tasks.all_tasks(suites):
+        seeds = eval_episode_seeds(task, episodes)
+        swapped_in = trained_place_instruction(task)
+        counts = {}
+        for name, place in (("own", None), ("swapped", swapped_in)):
+            outcomes = [o for o, _ in rollout(policy, task.id, seeds, policy.image_size,
+                                              place_instruction=place, swap_after=swap_after)]
+            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
+        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
+        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
+        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
+            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
+            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
+    return out
 
 
 # ---- CLI ----
