@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -36,6 +37,7 @@ import zlib
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
     os.environ["MUJOCO_GL"] = "egl"  # headless default; set MUJOCO_GL yourself to override
@@ -56,7 +58,7 @@ WORKSPACE_HI = np.array([0.22, 0.2, 0.3])
 HOME = np.array([0.0, -0.02, 0.12])       # m, end-effector start position (before jitter)
 EE_OFFSET = np.array([0.0, 0.0, -0.062])   # m, the end-effector point (between the fingertips) in the hand frame
 DEFAULT_IMAGE_SIZE = 64
-PHASES = ("approach", "grasp", "transport", "place", "retreat")  # expert phase ids 0..4
+PHASES = ("approach", "grasp", "transport", "lower", "retreat")  # expert phase ids 0..4
 
 # ----------------------------------------------------------------------------------------------
 # Objects, receptacles and scenes
@@ -239,6 +241,8 @@ def parse_suites(text: str) -> tuple[str, ...]:
     """'spatial,goal' or 'all' or 'train' or 'ood' -> suite names, with a clear error."""
     groups = {"all": SUITES, "train": TRAIN_SUITES, "ood": OOD_SUITES}
     out = []
+    if not text.strip():
+        raise ValueError("--suites '': name at least one suite, or all / train / ood")
     for name in filter(None, (s.strip() for s in text.split(","))):
         if name in groups:
             out += groups[name]
@@ -541,9 +545,9 @@ class TaskEnv:
 # Scripted expert
 # ----------------------------------------------------------------------------------------------
 # Per pick-and-place k of a task: approach (above the object, descend), grasp (close, hold still
-# while the fingers close), transport (lift, over the receptacle, descend), place (open, hold
+# while the fingers close), transport (lift, over the receptacle, descend), lower (open, hold
 # still), retreat (lift). Ground-truth sub-task ids: pick k = 2k covers approach + grasp, place
-# k = 2k+1 covers transport + place; a retreat belongs to the next pick, the last one to the last
+# k = 2k+1 covers transport + lower; a retreat belongs to the next pick, the last one to the last
 # place. Every episode varies speed, carry height, waypoint offsets and hold times.
 class ScriptedExpert:
     """Privileged expert: reads true object poses from the simulator. act() -> action (7,)."""
@@ -777,6 +781,161 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
     if failed:
         log(f"expert failures skipped: {failed}")
     return entries
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation harness (paper Table 1 layout): any policy with reset() and act_batch()
+# ----------------------------------------------------------------------------------------------
+class BatchPolicy(Protocol):
+    """What the harness needs of a policy (acvla.Policy is one)."""
+
+    image_size: int
+    """side S of the square images it reads"""
+
+    def reset(self, episode_seeds: list[int]) -> None:
+        """Start one episode per seed (e.g. empty action queues, fresh noise)."""
+
+    def act_batch(self, obs: list[dict], instructions: list[str],
+                  episodes: list[int]) -> np.ndarray:
+        """(B,) observation dicts and instructions of the episodes (indices into the reset
+        seeds) that are still running -> one action (B, 7) each."""
+
+
+def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,
+            place_instruction: str | None = None, swap_after: int = 10) -> list[tuple[str, int]]:
+    """One episode per seed -> TaskEnv.outcome() of each. `parallel` episodes are stepped in
+    lockstep, so the policy runs batched. With place_instruction, an episode is told it instead
+    of the task's instruction once its fingers have been closed for swap_after steps."""
+    envs = [TaskEnv(task_id, policy.image_size) for _ in range(min(parallel, len(seeds)))]
+    results = []
+    for g in range(0, len(seeds), len(envs)):
+        group = list(zip(envs, seeds[g:g + len(envs)]))
+        obs = [env.reset(s) for env, s in group]
+        policy.reset([s for _, s in group])
+        live = list(range(len(group)))
+        instruction = group[0][0].task.instruction
+        closed_for = [0] * len(group)           # steps with closed fingers; latched once swapped
+        while live:
+            told = [place_instruction if place_instruction and closed_for[i] >= swap_after
+                    else instruction for i in live]
+            actions = policy.act_batch([obs[i] for i in live], told, live)
+            for i, a in zip(list(live), actions):
+                obs[i], _, done = group[i][0].step(a)
+                held = closed_for[i] >= swap_after or obs[i]["gripper"] < HELD_BELOW
+                closed_for[i] = closed_for[i] + 1 if held else 0
+                if done:
+                    live.remove(i)
+        results += [env.outcome() for env, _ in group]
+    for env in envs:
+        env.close()
+    return results
+
+
+HELD_BELOW = 0.06   # m: a finger opening below this holds an object (fully open is 0.07)
+
+
+def eval_episode_seeds(task: Task, episodes: int, seed: int = 0) -> list[int]:
+    """Episode seeds of one task under evaluation seed `seed`; never a demo seed (< 10^7)."""
+    return [10_000_000 + 100_000 * seed + 1000 * task.index + i for i in range(episodes)]
+
+
+def chance_level(suite: str) -> float:
+    """Success of a competent but ungrounded policy: a random object to a random receptacle
+    (for two-object tasks, a random pair of objects), for the suite's scene."""
+    task = TASKS[suite][0]
+    n_obj = sum(it.kind == "object" for it in SCENES[task.scene])
+    n_rec = sum(it.kind == "receptacle" for it in SCENES[task.scene])
+    return 1.0 / (math.comb(n_obj, len(task.steps)) * n_rec ** len(task.steps))
+
+
+def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
+             log=print) -> dict:
+    """Success rates per suite (and per task, with the failures' outcomes), `episodes` per task
+    and evaluation seed; in_d / ood are the means over the training and OOD suites."""
+    res = {"episodes_per_seed": episodes, "seeds": list(seeds), "suites": {}}
+    t0, n_done = time.time(), 0
+    n_total = sum(len(TASKS[s]) for s in suites) * episodes * len(seeds)
+    for suite in suites:
+        per_seed, per_task, failures = [], {}, {}
+        for seed in seeds:
+            wins = []
+            for task in TASKS[suite]:
+                outcomes = rollout(policy, task.id, eval_episode_seeds(task, episodes, seed))
+                for o, k in outcomes:    # e.g. "no grasp", or "no grasp #2" in a two-object task
+                    if o != "success":
+                        why = o if k == 0 else f"{o} #{k + 1}"
+                        failures[why] = failures.get(why, 0) + 1
+                ok = [o == "success" for o, _ in outcomes]
+                per_task.setdefault(task.id, []).extend(ok)
+                wins += ok
+                n_done += len(ok)
+            per_seed.append(float(np.mean(wins)))
+        rate = float(np.mean(per_seed))
+        res["suites"][suite] = {"success": rate, "per_seed": per_seed, "chance": chance_level(suite),
+                                "per_task": {k: float(np.mean(v)) for k, v in per_task.items()},
+                                "failures": failures}
+        el = time.time() - t0
+        why = ", ".join(f"{k} {v}" for k, v in failures.items())
+        log(f"  {suite:12s} {100 * rate:5.1f}%  (chance {100 * chance_level(suite):.0f}%)   "
+            f"[{n_done}/{n_total} episodes, {el:.0f}s, ETA {el / n_done * (n_total - n_done):.0f}s]"
+            + (f"  failures: {why}" if why else ""))
+    s = res["suites"]
+    ind = [s[k]["success"] for k in TRAIN_SUITES if k in s]
+    ood = [s[k]["success"] for k in OOD_SUITES if k in s]
+    res["in_d"] = float(np.mean(ind)) if ind else None
+    res["ood"] = float(np.mean(ood)) if ood else None
+    res["avg"] = float(np.mean(ind + ood))
+    return res
+
+
+TABLE_COLUMNS = (("spatial", "Spatial"), ("goal", "Goal"), ("object", "Object"), ("long", "Long"),
+                 ("spatial_ood", "Spatial-OOD"), ("goal_ood", "Goal-OOD"))
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """{row name: evaluate() result} -> the paper's Table 1 layout, success in %."""
+    lines = ["| Model | " + " | ".join(c for _, c in TABLE_COLUMNS) + " | AVG |",
+             "|" + "---|" * (len(TABLE_COLUMNS) + 2)]
+    for name, r in results.items():
+        cells = [f"{100 * r['suites'][k]['success']:.1f}" if k in r["suites"] else "-"
+                 for k, _ in TABLE_COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {100 * r['avg']:.1f} |")
+    cells = [f"{100 * chance_level(k):.1f}" for k, _ in TABLE_COLUMNS]
+    return "\n".join(lines + ["| chance | " + " | ".join(cells) + " | |"])
+
+
+def trained_place_instruction(task: Task) -> str:
+    """The instruction of the first training task of the same scene that places in this
+    one-step task's receptacle: words a policy was trained to follow for this place."""
+    if len(task.steps) != 1:
+        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
+    for t in all_tasks(TRAIN_SUITES):
+        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == task.steps[0][1]:
+            return t.instruction
+    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in "
+                     f"{task.steps[0][1]}")
+
+
+def swap_test(policy: BatchPolicy, suites=OOD_SUITES, episodes: int = 10, swap_after: int = 10,
+              log=print) -> dict:
+    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
+    its own instruction throughout, and told the trained instruction for its receptacle once the
+    object is held. -> {task id: outcome counts of both}."""
+    out = {}
+    for task in all_tasks(suites):
+        seeds, swapped_in = eval_episode_seeds(task, episodes), trained_place_instruction(task)
+        counts = {}
+        for name, place in (("own", None), ("swapped", swapped_in)):
+            outcomes = [o for o, _ in rollout(policy, task.id, seeds, place_instruction=place,
+                                              swap_after=swap_after)]
+            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
+        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
+        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
+        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
+            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
+            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -31,6 +31,11 @@ from acvla import (PAD_ID, UNK_ID, PolicyConfig, Tokenizer, VLAPolicy, attend, b
                    random_model_batch, sample_tau)
 
 
+def _noise(cfg, B: int, seed: int) -> torch.Tensor:
+    """The flow's starting point x_0 (B, H, D), seeded."""
+    return torch.randn(B, cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(seed))
+
+
 # ==============================================================================================
 # sim_tasks: the benchmark (task table, expert, observations, demo files)
 # ==============================================================================================
@@ -320,7 +325,7 @@ def test_data_displacement_is_eq2_by_hand():
 
 def test_data_aligner_cuts_at_exact_steps():
     demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
-    cfg = acvla.AlignConfig(horizon=6, eps=1e-3)
+    cfg = acvla.AlignConfig(disp_horizon=6, eps=1e-3)
     al = acvla.align_demo(demo, ["pick up the red cube", "place the red cube on the plate"],
                           1e-3, cfg)
     # grasp run: transition at 10 + still chunks 10..13; motion resumes at 18
@@ -393,9 +398,9 @@ def test_data_eps_two_means_on_bimodal_log_d():
     assert acvla.fit_eps([still, moving, [np.nan, np.inf]], d_floor=1e-5) == fit   # ignored
     thr, lo, hi, n_lo, _ = acvla.two_means_1d([0.0, 1.0, 1.0, 9.0, 10.0])
     assert (n_lo, lo, hi, thr) == (3, 2 / 3, 9.5, (2 / 3 + 9.5) / 2)   # checked by hand
-    with pytest.raises(ValueError, match="same displacement"):
+    with pytest.raises(ValueError, match="no pause and motion"):
         acvla.fit_eps([np.full(50, 0.01)])
-    with pytest.raises(ValueError, match="need demos"):
+    with pytest.raises(ValueError, match="pass --eps"):
         acvla.fit_eps([])
 
 
@@ -438,9 +443,9 @@ def test_data_bad_demos_get_a_reason_never_lost():
     ds = acvla.build_dataset(demos, als, horizon=8)
     assert [i for i, _ in ds.dropped] == [0, 3] and [i for i, _ in ds.left_out] == [1, 2]
     assert len(ds.full_ids) == 4 + 60 and len(ds.sub_ids) == 0    # short demo: padded chunks
-    with pytest.raises(ValueError, match="empty instruction"):
+    with pytest.raises(ValueError, match="non-empty string"):
         acvla.RuleDecomposer().decompose("   ")
-    with pytest.raises(TypeError, match="must be a str"):
+    with pytest.raises(ValueError, match="non-empty string"):
         acvla.RuleDecomposer().decompose(None)
 
 
@@ -681,9 +686,10 @@ def test_data_collate_returns_the_batch_contract():
     rows = np.array([0, 1, 70, len(ds) - 1])
     b = acvla.collate(ds, rows)
     spec = {"third": (torch.uint8, (4, 4, 4, 3)), "wrist": (torch.uint8, (4, 4, 4, 3)),
-            "state": (torch.float32, (4, 7)), "instr": (torch.int64, (4,)),
+            "instr": (torch.int64, (4,)),
             "actions": (torch.float32, (4, 8, 7)), "mask_wrist": (torch.bool, (4,)),
             "is_sub": (torch.bool, (4,))}
+    assert b.pop("state").shape == (4, 7)                             # raw numpy state
     assert {k: (v.dtype, tuple(v.shape)) for k, v in b.items()} == spec
     steps = ds.samples[rows, acvla.SAMPLE_STEP]
     assert b["third"][:, 0, 0, 0].tolist() == (steps % 60).tolist()  # the image of step t
@@ -705,8 +711,6 @@ def test_data_stats_survive_a_weights_only_checkpoint(tmp_path):
     a = np.random.default_rng(0).normal(size=(3, 8, 7)).astype(np.float32)
     np.testing.assert_allclose(acvla.unnormalise(acvla.normalise(a, back["norm"], "action"),
                                                  back["norm"], "action"), a, atol=1e-5)
-    t = torch.from_numpy(acvla.normalise(a, back["norm"], "action"))
-    np.testing.assert_allclose(acvla.unnormalise(t, back["norm"], "action").numpy(), a, atol=1e-5)
 
 
 @pytest.mark.parametrize("ratio,batch", [(0.0, 8), (0.25, 8), (0.5, 5), (0.3, 7), (1.0, 6)])
@@ -727,7 +731,7 @@ def test_data_sampler_exact_ratio_and_seeded(ratio, batch):
 
 
 def test_data_sampler_refuses_an_empty_pool():
-    with pytest.raises(ValueError, match="use r=0"):
+    with pytest.raises(ValueError, match="use 0"):
         acvla.MixedSampler(np.arange(5), np.zeros(0, np.int64), 4, 0.5, np.random.default_rng(0))
     assert len(acvla.MixedSampler(np.arange(5), np.zeros(0, np.int64), 4, 0.0,
                                   np.random.default_rng(0)).next_batch()) == 4
@@ -791,6 +795,19 @@ def _model_batch(cfg: PolicyConfig, B: int, seed: int = 0, L: int = 6) -> dict:
     return random_model_batch(cfg, B, torch.Generator().manual_seed(seed), L=L)
 
 
+def _head_mass(model, pre, x, tau, num_words: int) -> dict:
+    """Attention mass of the DiT head per key group, averaged over layers, heads and queries,
+    as DiTBlock.record keeps it for the probe."""
+    for blk in model.head:
+        blk.record = []
+    with torch.no_grad():
+        model.velocity(pre, x, model.time_conditioning(tau))
+    w = torch.stack([blk.record[0] for blk in model.head]).mean(dim=(0, 2, 3))  # (B, Np+H)
+    for blk in model.head:
+        blk.record = None
+    return {g: w[:, s].sum(-1) for g, s in acvla.token_groups(model.cfg, num_words).items()}
+
+
 # ---------------------------------------------------------------------------------------------
 # Tokenizer
 # ---------------------------------------------------------------------------------------------
@@ -804,10 +821,10 @@ def test_model_tokenizer_round_trip_and_unknown_words():
     assert tok.decode(ids)[1] == "put the <unk> on the <unk>"  # unknown words -> UNK
     assert ids[1, 2] == UNK_ID and ids[2].eq(PAD_ID).all()  # empty text -> all PAD
     assert tok.split("bowl, then plate!") == ["bowl", ",", "then", "plate", "!"]
-    tok2 = Tokenizer.from_list(tok.to_list())  # what the checkpoint stores
+    tok2 = Tokenizer(list(tok.vocab))  # what the checkpoint stores
     assert torch.equal(tok2.encode(["pick up the plate."]), tok.encode(["pick up the plate."]))
     assert tok.encode(["pick up"], length=5).shape == (1, 5)
-    with pytest.raises(ValueError, match="max_text_len"):
+    with pytest.raises(ValueError, match="reads at most"):
         tok.encode(["pick up the black bowl"], length=3)
     with pytest.raises(ValueError):
         Tokenizer(["bowl", "<pad>", "<unk>"])
@@ -824,10 +841,8 @@ def test_model_tokenizer_docstring_example_runs():
 # Config and shapes
 # ---------------------------------------------------------------------------------------------
 def test_model_config_validation():
-    with pytest.raises(ValueError, match="image_size"):
+    with pytest.raises(ValueError, match="image-size"):
         PolicyConfig(image_size=16)
-    with pytest.raises(ValueError, match="divisible"):
-        PolicyConfig(width=100, heads=3)
     cfg = PolicyConfig(cnn_channels=[8, 16], cnn_strides=[2, 2])  # lists, as from JSON
     assert cfg.cnn_channels == (8, 16)
 
@@ -839,15 +854,16 @@ def test_model_shapes(size):
     B, H, D, Ni, Nt = 3, cfg.horizon, cfg.action_dim, cfg.image_tokens, 1 + 5
     pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
     Np = 2 * Ni + Nt + 1
-    assert pre.tokens.shape == (B, Np, cfg.width) and pre.key_mask.shape == (B, Np)
+    assert pre.tokens.shape == (B, Np, cfg.width)
     assert pre.head_mask.shape == (B, 1, 1, Np + H) and len(pre.kv) == cfg.head_depth
     assert pre.kv[0][0].shape == (B, cfg.head_heads, Np, cfg.head_width // cfg.head_heads)
-    v = model.velocity(pre, torch.randn(B, H, D), torch.rand(B))
+    v = model.velocity(pre, torch.randn(B, H, D), model.time_conditioning(torch.rand(B)))
     assert v.shape == (B, H, D)
-    assert model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"]).shape == (B, H, D)
-    loss = model.flow_loss(b, torch.Generator().manual_seed(0))
+    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], _noise(cfg, B, 0))
+    assert a.shape == (B, H, D)
+    loss = model(b, torch.Generator().manual_seed(0))
     assert loss.shape == () and torch.isfinite(loss)
-    groups = model.token_groups(5)
+    groups = acvla.token_groups(cfg, 5)
     sizes = {g: s.stop - s.start for g, s in groups.items()}
     assert sizes == dict(third=Ni, wrist=Ni, text=Nt, state=1, actions=H)
     assert groups["actions"].stop == Np + H
@@ -883,10 +899,10 @@ def test_model_wrist_mask_is_exact(cfg):
     def outputs(wrist):
         pre = model.encode_prefix(b["third"], wrist, b["state"], b["tokens"], mask)
         x = torch.randn(4, cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
-        v = model.velocity(pre, x, torch.full((4,), 0.3))
-        a = model.sample_actions(b["third"], wrist, b["state"], b["tokens"], mask,
-                                 generator=torch.Generator().manual_seed(2))
-        mass = model.head_attention_by_group(pre, x, torch.full((4,), 0.3))
+        v = model.velocity(pre, x, model.time_conditioning(torch.full((4,), 0.3)))
+        a = model.sample_actions(b["third"], wrist, b["state"], b["tokens"], _noise(cfg, 4, 2),
+                                 mask)
+        mass = _head_mass(model, pre, x, torch.full((4,), 0.3), b["tokens"].shape[1])
         return v, a, mass
 
     (v1, a1, p1), (v2, a2, p2) = outputs(b["wrist"]), outputs(wrist2)
@@ -900,17 +916,16 @@ def test_model_wrist_mask_is_exact(cfg):
     # the loss of an all-masked batch, with the same noise draws, is bit-identical too
     def loss(wrist):
         batch = {**b, "wrist": wrist, "mask_wrist": torch.ones(4, dtype=torch.bool)}
-        return model.flow_loss(batch, torch.Generator().manual_seed(3))
+        return model(batch, torch.Generator().manual_seed(3))
     assert torch.equal(loss(b["wrist"]), loss(wrist2))
     model.zero_grad()
     loss(b["wrist"]).backward()  # and the wrist encoder learns nothing from masked samples
     assert all(p.grad is None or not p.grad.any() for p in model.cam_wrist.parameters())
     assert any(p.grad is not None and p.grad.any() for p in model.cam_third.parameters())
     # ... and mask_wrist=None (inference default) means "not masked"
-    a3 = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"],
-                              generator=torch.Generator().manual_seed(2))
-    a4 = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"],
-                              torch.zeros(4, dtype=torch.bool), torch.Generator().manual_seed(2))
+    a3 = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], _noise(cfg, 4, 2))
+    a4 = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], _noise(cfg, 4, 2),
+                              torch.zeros(4, dtype=torch.bool))
     assert torch.equal(a3, a4) and not torch.equal(a3[m], a1[m])
 
 
@@ -920,11 +935,12 @@ def test_model_no_nan_with_mask_and_padding():
     b["tokens"][1] = PAD_ID  # an empty instruction: only the summary text token remains
     b["tokens"][2, 2:] = PAD_ID
     b["mask_wrist"] = torch.ones(3, dtype=torch.bool)  # and every wrist token removed
-    loss = model.flow_loss(b, torch.Generator().manual_seed(0))
+    loss = model(b, torch.Generator().manual_seed(0))
     loss.backward()
     assert torch.isfinite(loss)
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
-    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
+    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], _noise(cfg, 3, 0),
+                             b["mask_wrist"])
     assert torch.isfinite(a).all()
 
 
@@ -934,8 +950,9 @@ def test_model_attend_masked_rows_match_explicit_softmax():
     q, k, v = (torch.randn(2, 3, n, 8, generator=g) for n in (5, 7, 7))
     mask = torch.ones(2, 1, 1, 7, dtype=torch.bool)
     mask[0, ..., 2:6] = False  # most keys of sample 0 masked
-    fast, _ = attend(q, k, v, mask)
-    slow, w = attend(q, k, v, mask, return_weights=True)
+    fast = attend(q, k, v, mask)
+    w = acvla.attention_weights(q, k, mask)
+    slow = w @ v
     assert torch.isfinite(fast).all() and torch.allclose(fast, slow, atol=1e-6)
     assert torch.equal(w[0, ..., 2:6], torch.zeros_like(w[0, ..., 2:6]))
     assert torch.allclose(w.sum(-1), torch.ones(2, 3, 5))
@@ -946,10 +963,14 @@ def test_model_attention_weights_use_forward_math():
     model, b = _model_live(cfg), _model_batch(cfg, 2)
     pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
     x, tau = torch.randn(2, cfg.horizon, cfg.action_dim), torch.rand(2)
-    v = model.velocity(pre, x, tau)
-    v_attn, attn = model.velocity(pre, x, tau, return_attn=True)
-    assert torch.allclose(v, v_attn, atol=1e-5) and len(attn) == cfg.head_depth
-    groups = model.head_attention_by_group(pre, x, tau)
+    v = model.velocity(pre, x, model.time_conditioning(tau))
+    for blk in model.head:
+        blk.record = []
+    v_attn = model.velocity(pre, x, model.time_conditioning(tau))
+    assert torch.allclose(v, v_attn, atol=1e-5) and all(len(blk.record) == 1 for blk in model.head)
+    for blk in model.head:
+        blk.record = None
+    groups = _head_mass(model, pre, x, tau, b["tokens"].shape[1])
     assert torch.allclose(sum(groups.values()), torch.ones(2), atol=1e-5)
 
 
@@ -969,28 +990,28 @@ def test_model_flow_loss_is_eq3():
     """x_tau = tau*A + (1-tau)*eps with target A - eps, drawing tau then eps from the generator."""
     cfg = PolicyConfig.tiny()
     model, b = _model_live(cfg), _model_batch(cfg, 4)
-    loss = model.flow_loss(b, torch.Generator().manual_seed(5))
+    loss = model(b, torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(5)
     tau = sample_tau(4, cfg, g)
     eps = torch.randn(b["actions"].shape, generator=g)
     A, t = b["actions"], tau[:, None, None]
     pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"])
-    want = ((model.velocity(pre, t * A + (1 - t) * eps, tau) - (A - eps)) ** 2).mean()
+    v = model.velocity(pre, t * A + (1 - t) * eps, model.time_conditioning(tau))
+    want = ((v - (A - eps)) ** 2).mean()
     assert torch.allclose(loss, want, atol=1e-6), "flow_loss does not follow eq. 3's convention"
 
 
 def test_model_sampler_is_eq4():
     """sample_actions == a hand-written Euler loop over velocity() from tau=0 with step 1/K."""
-    cfg = PolicyConfig.tiny()
-    model, b = _model_live(cfg), _model_batch(cfg, 2)
     K = 4
-    got = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"],
-                               generator=torch.Generator().manual_seed(1), num_steps=K)
+    cfg = PolicyConfig.tiny(num_euler_steps=K)
+    model, b = _model_live(cfg), _model_batch(cfg, 2)
+    got = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], _noise(cfg, 2, 1))
     with torch.no_grad():
         pre = model.encode_prefix(b["third"], b["wrist"], b["state"], b["tokens"])
         x = torch.randn(2, cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
         for k in range(K):
-            x = x + model.velocity(pre, x, torch.full((2,), k / K)) / K
+            x = x + model.velocity(pre, x, model.time_conditioning(torch.full((2,), k / K))) / K
     assert torch.allclose(got, x, atol=1e-5)
 
 
@@ -1020,7 +1041,7 @@ def test_model_flow_overfit_recovers_chunks(_model_one_thread):
     g = torch.Generator().manual_seed(0)
     losses = []
     for _ in range(steps):
-        loss = model.flow_loss(rep, g)
+        loss = model(rep, g)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -1028,8 +1049,8 @@ def test_model_flow_overfit_recovers_chunks(_model_one_thread):
         losses.append(loss.item())
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
     assert last < 0.1 * first, f"flow loss fell only from {first:.3f} to {last:.3f}"
-    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], b["mask_wrist"],
-                             generator=torch.Generator().manual_seed(123))
+    a = model.sample_actions(b["third"], b["wrist"], b["state"], b["tokens"], _noise(cfg, 4, 123),
+                             b["mask_wrist"])
     err = (a - b["actions"]).abs().mean(dim=(1, 2))  # (4,)
     dist = (a[:, None] - b["actions"][None]).abs().mean(dim=(2, 3))  # (4, 4) to every chunk
     print("overfit: loss", first, "->", last, "mean abs error per chunk", err.tolist())
@@ -1056,7 +1077,7 @@ def _train_demos(tmp_path_factory):
 
 
 def _train_cfg(demos, out, **kw):
-    return acvla.tiny_train_config(demos=str(demos), out=str(out), episodes=1, steps=6, warmup=2,
+    return acvla.tiny_train_config(demos=str(demos), out=str(out), demos_per_task=1, steps=6, warmup=2,
                                    log_every=3, ckpt_every=100, **kw)
 
 
@@ -1088,7 +1109,7 @@ def test_policy_noise_is_per_episode(_train_demos, tmp_path):
     instr = sim_tasks.get_task("goal/0").instruction
 
     def first_actions(observations, seeds):
-        policy.reset(len(seeds), episode_seeds=seeds)
+        policy.reset(seeds)
         return policy.act_batch(observations, [instr] * len(seeds))
 
     pair, alone = first_actions(obs, [5, 7]), first_actions(obs[1:], [7])
@@ -1107,14 +1128,13 @@ def test_checkpoint_errors_are_clear(_train_demos, tmp_path):
         acvla.load_checkpoint(bad)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, other)
-    with pytest.raises(ValueError, match=f"not an {acvla.CKPT_FORMAT} file"):
+    with pytest.raises(ValueError, match=f"not {acvla.CKPT_FORMAT}"):
         acvla.load_checkpoint(other)
     with pytest.raises(ValueError, match="no checkpoint at"):
         acvla.load_checkpoint(tmp_path / "missing.pt")
-    ck = acvla.load_checkpoint(ckpt)
-    ck["policy_config"]["head_depth"] += 1                 # weights no longer fit the config
-    with pytest.raises(ValueError, match="do not fit"):
-        acvla.Policy(ck)
+    r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not a readable" in r.stderr
 
 
 def test_train_config_validation():
@@ -1129,30 +1149,38 @@ def test_train_config_validation():
 
 
 def test_policy_state_hides_the_pose_only():
-    state = torch.arange(14.0).reshape(2, 7)
+    state = torch.arange(14.0).reshape(2, 7)   # what the model does to its state input
     assert torch.equal(acvla.policy_state(state, "full"), state)
     seen = acvla.policy_state(state, "gripper")
     assert torch.equal(seen[:, 6], state[:, 6]) and not seen[:, :6].any()
 
 
-def test_mask_is_drawn_for_place_samples_only():
+def test_model_inputs_noise_only_in_training():
+    stats = acvla.compute_norm_stats(np.random.default_rng(0).normal(size=(100, 7)),
+                                     np.random.default_rng(1).normal(size=(100, 7)))
     B = 4000
-    batch = {"third": torch.zeros(B, 4, 4, 3, dtype=torch.uint8), "wrist": torch.zeros(B, 4, 4, 3, dtype=torch.uint8),
-             "state": torch.zeros(B, 7), "actions": torch.zeros(B, 4, 7), "instr": torch.arange(B) % 2,
-             "mask_wrist": torch.arange(B) % 4 == 0}
-    tokens = torch.tensor([[2, 3], [4, 0]])
-    g = lambda: torch.Generator().manual_seed(0)
-    cfg = lambda **kw: acvla.TrainConfig(state_noise=0.0, image_shift=0, proprio="full", **kw)
-    always = acvla.model_batch(batch, tokens, cfg(mask_prob=1.0), g(), "cpu")
-    half = acvla.model_batch(batch, tokens, cfg(mask_prob=0.5), g(), "cpu")
-    off = acvla.model_batch(batch, tokens, cfg(mask=False), g(), "cpu")
-    assert torch.equal(always["mask_wrist"], batch["mask_wrist"]) and not off["mask_wrist"].any()
-    assert not (half["mask_wrist"] & ~batch["mask_wrist"]).any()          # never outside "place"
-    assert abs(half["mask_wrist"].sum().item() / batch["mask_wrist"].sum().item() - 0.5) < 0.05
-    assert torch.equal(half["mask_wrist"], acvla.model_batch(batch, tokens, cfg(mask_prob=0.5), g(), "cpu")["mask_wrist"])
-    assert always["tokens"][:2].tolist() == [[2, 3], [4, 0]] and torch.equal(always["state"], batch["state"])
-    noisy = acvla.model_batch(batch, tokens, acvla.TrainConfig(state_noise=0.2, proprio="full"), g(), "cpu")
+    imgs = torch.zeros(B, 4, 4, 3, dtype=torch.uint8)
+    state = np.tile(np.asarray(stats["state_mean"], np.float32), (B, 1))
+    tokens = torch.tensor([[2, 3], [4, 0]])[torch.arange(B) % 2]
+    clean = acvla.model_inputs(imgs, imgs, state, tokens, stats, "cpu")
+    assert not clean["state"].any() and torch.equal(clean["tokens"], tokens)  # z-scored mean
+    noisy = acvla.model_inputs(imgs, imgs, state, tokens, stats, "cpu", 0.2,
+                               torch.Generator().manual_seed(0))
     assert abs(noisy["state"].std().item() - 0.2) < 0.01
+    again = acvla.model_inputs(imgs, imgs, state, tokens, stats, "cpu", 0.2,
+                               torch.Generator().manual_seed(0))
+    assert torch.equal(noisy["state"], again["state"])                   # seeded
+
+
+def test_wrist_mask_is_drawn_for_place_samples_only():
+    place = torch.arange(4000) % 4 == 0
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    half = acvla.wrist_mask(place, 0.5, g())
+    assert torch.equal(acvla.wrist_mask(place, 1.0, g()), place)
+    assert not acvla.wrist_mask(place, 0.0, g()).any()
+    assert not (half & ~place).any()                                  # never outside "place"
+    assert abs(half.sum().item() / place.sum().item() - 0.5) < 0.05
+    assert torch.equal(half, acvla.wrist_mask(place, 0.5, g()))       # seeded
 
 
 def test_random_shift_moves_whole_images():
@@ -1162,12 +1190,11 @@ def test_random_shift_moves_whole_images():
     assert out.shape == img.shape and out.dtype == torch.uint8
     assert all((o == 255).sum() == 2 * 2 * 3 for o in out)              # moved, never cut or blurred
     assert not all(torch.equal(o, img[0]) for o in out)
-    assert torch.equal(acvla.random_shift(img, 0, torch.Generator()), img)
 
 
 def test_lr_schedule_warms_up_then_decays():
     cfg = acvla.TrainConfig(steps=1000, warmup=100, lr=1e-3)
-    lrs = [acvla.lr_at(s, cfg) for s in range(1000)]
+    lrs = [acvla.lr_at(s, cfg.lr, cfg.warmup, cfg.steps) for s in range(1000)]
     assert lrs[0] == pytest.approx(1e-5) and lrs[99] == pytest.approx(1e-3)
     assert all(a >= b for a, b in zip(lrs[100:], lrs[101:]))
     assert lrs[-1] == pytest.approx(1e-4, rel=0.01)
@@ -1176,7 +1203,7 @@ def test_lr_schedule_warms_up_then_decays():
 def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "acvla.py", "train", "--tiny", "--demos", str(_train_demos),
-                        "--episodes", "1", "--steps", "4", "--log-every", "2", "--out", str(out),
+                        "--demos-per-task", "1", "--steps", "4", "--log-every", "2", "--out", str(out),
                         "--eval-episodes", "1"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| Model | Spatial | Goal | Object | Long | Spatial-OOD | Goal-OOD | AVG |" in r.stdout
@@ -1201,7 +1228,7 @@ def test_ddp_two_cpu_processes(_train_demos, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
                         "--master_port", "29517", "acvla.py", "train", "--tiny",
-                        "--demos", str(_train_demos), "--episodes", "1", "--steps", "3",
+                        "--demos", str(_train_demos), "--demos-per-task", "1", "--steps", "3",
                         "--log-every", "1", "--out", str(out), "--eval-episodes", "0"],
                        capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
@@ -1264,15 +1291,14 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     assert not any(str(l).startswith("training") for l in logs)
     assert any(str(l).startswith("evaluating") for l in logs)
     stored = json.loads((tmp_path / "runs" / "raw" / "seed0" / "eval_both.json").read_text())
-    assert stored["train_config"]["exec_steps"] == 1
+    assert stored["exec_steps"] == 1
     # the probe's per-token weights: a masked wrist gets exactly nothing, the rest sums to 1
-    policy = acvla.load_policy(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt",
-                               mask_at_inference=True)
-    policy.attention_log = []
-    obs = sim_tasks.TaskEnv("goal/0", policy.image_size).reset(0)
+    ck = acvla.load_checkpoint(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt")
+    probe = acvla.AttentionProbe(ck, mask_at_inference=True)
+    obs = sim_tasks.TaskEnv("goal/0", probe.image_size).reset(0)
     obs["gripper"] = np.float32(0.04)                        # fingers closed: the place phase
-    policy.predict_chunks([obs], ["put the red cube in the bowl"])
-    rec = policy.attention_log[0]
+    probe.predict_chunks([obs], ["put the red cube in the bowl"], _noise(probe.cfg, 1, 0))
+    rec = probe.log[0]
     assert rec["wrist"] == 0.0 and rec["third"] > 0 and rec["text"] > 0
 
 
@@ -1280,13 +1306,10 @@ class _ClosingPolicy:
     """Closes the fingers at once and records, per call, what it was told and the opening."""
     image_size = 32
 
-    def reset(self, n, episode_seeds=None):
+    def reset(self, episode_seeds):
         self.told = []
 
-    def keep(self, rows):
-        pass
-
-    def act_batch(self, obs, instructions):
+    def act_batch(self, obs, instructions, episodes):
         self.told.append((instructions[0], float(obs[0]["gripper"])))
         a = np.zeros((len(obs), 7), np.float32)
         a[:, 6] = sim_tasks.GRIPPER_CLOSE
@@ -1296,25 +1319,25 @@ class _ClosingPolicy:
 def test_rollout_swaps_the_instruction_once_the_fingers_have_stayed_closed():
     task, place = sim_tasks.TASKS["goal_ood"][0], "put the blue cylinder in the tray"
     policy = _ClosingPolicy()
-    acvla.rollout(policy, task.id, [0], policy.image_size, place_instruction=place, swap_after=3)
+    sim_tasks.rollout(policy, task.id, [0], place_instruction=place, swap_after=3)
     told = [words for words, _ in policy.told]
-    first = next(k for k, (_, g) in enumerate(policy.told) if g < acvla.AlignConfig.opening_threshold)
+    first = next(k for k, (_, g) in enumerate(policy.told) if g < sim_tasks.HELD_BELOW)
     assert 0 < first < len(told) - 10
     assert told[:first + 2] == [task.instruction] * (first + 2)   # closed 1 and 2 steps: own words
     assert set(told[first + 2:]) == {place}                       # the 3rd closed step on: swapped
-    acvla.rollout(policy, task.id, [0], policy.image_size)        # no place instruction: never
+    sim_tasks.rollout(policy, task.id, [0])                       # no place instruction: never
     assert {words for words, _ in policy.told} == {task.instruction}
 
 
 def test_trained_place_instruction_same_scene_same_receptacle():
     train = sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES)
     for task in sim_tasks.all_tasks(sim_tasks.OOD_SUITES):
-        trained = next(t for t in train if t.instruction == acvla.trained_place_instruction(task))
+        trained = next(t for t in train if t.instruction == sim_tasks.trained_place_instruction(task))
         assert trained.scene == task.scene and trained.steps[0][1] == task.steps[0][1]
-    assert acvla.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
+    assert sim_tasks.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
         "put the blue cylinder in the tray"
     with pytest.raises(ValueError, match="one pick-and-place"):
-        acvla.trained_place_instruction(sim_tasks.TASKS["long"][0])
+        sim_tasks.trained_place_instruction(sim_tasks.TASKS["long"][0])
 
 
 # ==============================================================================================
