@@ -129,20 +129,10 @@ class LLMConfig:
     """seconds slept before retry k (k = 0, 1, ...): backoff_s * 2**k"""
 
     def __post_init__(self):
-        check(re.match(r"^https?://", self.url or "") is not None, f"LLM url {self.url!r}",
-              "give an http(s) base URL such as http://127.0.0.1:8000/v1 (--llm-url)")
-        check(bool(self.model), "LLM model", "name the served model (--llm-model)")
+        check(re.match(r"^https?://", self.url) is not None, f"--llm-url {self.url!r}",
+              "give an http(s) base URL such as http://127.0.0.1:8000/v1")
+        check(bool(self.model), "--llm-model", "name the served model")
         check(self.timeout_s > 0, f"--llm-timeout {self.timeout_s}", "must be > 0 seconds")
-
-    @classmethod
-    def from_env(cls, url=None, model=None, api_key=None, **kw) -> "LLMConfig":
-        """Flags win over environment: ACVLA_LLM_URL (or OPENAI_BASE_URL), ACVLA_LLM_MODEL,
-        ACVLA_LLM_API_KEY (or OPENAI_API_KEY)."""
-        env = os.environ
-        return cls(url=url or env.get("ACVLA_LLM_URL") or env.get("OPENAI_BASE_URL", ""),
-                   model=model or env.get("ACVLA_LLM_MODEL", ""),
-                   api_key=api_key or env.get("ACVLA_LLM_API_KEY") or env.get("OPENAI_API_KEY", ""),
-                   **kw)
 
 
 @dataclass
@@ -291,14 +281,12 @@ def tiny_train_config(**overrides) -> TrainConfig:
 # to the object (README, "Design choices"). Any other action (turn on, open, close, push) is
 # one sub-task, pronouns resolved.
 class DecomposeWarning(UserWarning):
-    """A decomposer could not do its best (unparsed instruction, LLM failure) and fell back."""
+    """A decomposer fell back (an unparsed instruction, an LLM failure)."""
 
 
 class Decomposer(Protocol):
-    """Splits one instruction into its ordered sub-task instructions (N >= 1, its own choice)."""
-
     def decompose(self, instruction: str) -> list[str]:
-        ...
+        """One instruction -> its ordered sub-task instructions (N >= 1, the decomposer's call)."""
 
 
 def check_instruction(instruction) -> str:
@@ -316,8 +304,8 @@ _VERBS = _PICK_VERBS | _PLACE_VERBS | _OTHER_VERBS
 _CONNECTORS = {"and", "then", ",", ";"}          # words that may join two clauses
 _LEADING = {"please", "first", "now", "finally"}  # dropped at the start of a clause
 _DETERMINERS = {"the", "a", "an"}
-# after a pick/place verb these start its object, so the verb starts a clause even with no
-# connector before it ("... on the plate pick up the cube ...", a run-on sentence)
+# after a pick/place verb these start its object, so the verb opens a clause even with no
+# connector before it: "... on the plate pick up the cube ..." is two clauses
 _CLAUSE_OPENERS = {"up", "down", "it", "both"} | _DETERMINERS
 # where the target of a placement starts; longest alternatives first, matched at word bounds
 _TARGET_PREP = re.compile(r"\b(on top of|to the (?:left|right|front|back) of|in front of|"
@@ -342,26 +330,21 @@ def _split_objects(text: str) -> list[str]:
     """'the red cube and the blue cylinder' -> two objects; 'the yellow and white mug' -> one;
     an 'and' after 'between' belongs to the qualifier ('between the plate and the ramekin')."""
     words, parts, cur = text.split(), [], []
-    for i, w in enumerate(words):
-        nxt = words[i + 1] if i + 1 < len(words) else ""
+    for w, nxt in zip(words, words[1:] + [""]):
         if w == "and" and nxt in _DETERMINERS and cur and "between" not in cur:
             parts.append(" ".join(cur))
             cur = []
         else:
             cur.append(w)
-    parts.append(" ".join(cur))
-    return [p for p in parts if p]
+    return [p for p in parts + [" ".join(cur)] if p]
 
 
 def _singular(noun_phrase: str) -> str:
-    """'moka pots' -> 'moka pot', 'boxes' -> 'box' (only the last word; good enough for objects)."""
-    words = noun_phrase.split()
-    last = words[-1]
-    if re.search(r"(x|s|ch|sh)es$", last):
-        last = last[:-2]
-    elif last.endswith("s") and not last.endswith("ss"):
-        last = last[:-1]
-    return " ".join(words[:-1] + [last])
+    """'moka pots' -> 'moka pot', 'boxes' -> 'box' (the last word only)."""
+    head, _, last = noun_phrase.rpartition(" ")
+    last = last[:-2] if re.search(r"(x|s|ch|sh)es$", last) else \
+        last[:-1] if last.endswith("s") and not last.endswith("ss") else last
+    return f"{head} {last}".strip()
 
 
 class _ParseError(Exception):
@@ -371,12 +354,12 @@ class _ParseError(Exception):
 class RuleDecomposer:
     """Offline decomposer for LIBERO-style phrasing; no model, deterministic.
 
-    Handles clauses joined by 'and' / 'then' / commas (or run together), each starting with a verb:
+    Clauses joined by 'and' / 'then' / commas (or run together), each starting with a verb:
         pick up X [and place it on Y]    put/place/stack X on/in/... Y    put both X and Y in Z
         put both Xs on Z                 turn on / open / close / push ... (one sub-task each)
-    'it' means the last noun phrase of the previous clause ("turn on the stove and put the moka
-    pot on it" -> on the stove); a bare 'inside' means inside that noun phrase. An instruction it
-    cannot parse comes back as the one sub-task [instruction], with a DecomposeWarning.
+    'it' is the last noun phrase of the previous clause ("turn on the stove and put the moka pot
+    on it"); a bare 'inside' means inside it. What it cannot parse comes back whole, with a
+    DecomposeWarning, never as a wrong sub-task.
 
     >>> RuleDecomposer().decompose("pick up the red cube and place it on the plate")
     ['pick up the red cube', 'place it on the plate']
@@ -396,18 +379,17 @@ class RuleDecomposer:
     def _parse(self, text: str) -> list[str]:
         tokens = text.replace(",", " , ").replace(";", " ; ").split()
         clauses, cur = [], []
-        for tok, nxt in zip(tokens, tokens[1:] + [""]):  # a clause starts at a verb after a
-            run_on = tok in _PICK_VERBS | _PLACE_VERBS and nxt in _CLAUSE_OPENERS  # connector
+        for tok, nxt in zip(tokens, tokens[1:] + [""]):  # a verb after a connector opens one
+            run_on = tok in _PICK_VERBS | _PLACE_VERBS and nxt in _CLAUSE_OPENERS
             if tok in _VERBS and cur and (cur[-1] in _CONNECTORS or run_on):
                 while cur and cur[-1] in _CONNECTORS:
                     cur.pop()
                 clauses.append(cur)
                 cur = []
             cur.append(tok)
-        clauses.append(cur)
         subtasks: list[str] = []
         noun_phrases: list[str] = []  # every noun phrase mentioned so far, in order
-        for words in clauses:
+        for words in clauses + [cur]:
             while words and words[0] in _LEADING:
                 words = words[1:]
             if not words:
@@ -464,9 +446,7 @@ class RuleDecomposer:
             last = done[-1][len("pick up "):] if done and done[-1].startswith("pick up ") else None
             new = []
             for obj in objects:              # held = the previous clause just picked it up
-                held = (not new and last is not None
-                        and strip_qualifier(last) == strip_qualifier(obj))
-                if not held:
+                if new or last is None or strip_qualifier(last) != strip_qualifier(obj):
                     new.append(f"pick up {obj}")
                 new.append(f"place it {prep} {target}")
             return new, objects + [target]
@@ -481,9 +461,8 @@ class RuleDecomposer:
         raise _ParseError(f"clause {' '.join(words)!r} does not start with a known verb")
 
 
-# The LLM prompt: a system message with the grammar above, then few-shot pairs sent as user /
-# assistant turns. The answers are exactly what RuleDecomposer returns (a test checks it), so an
-# LLM and the rules write the same kind of sub-task strings.
+# The LLM prompt: the grammar above as a system message, then few-shot pairs as user/assistant
+# turns whose answers are exactly the rules' (a test checks it): both write the same strings.
 LLM_SYSTEM_PROMPT = """\
 You split a robot manipulation instruction into the ordered sub-tasks a robot arm carries out.
 Reply with a JSON array of strings and nothing else: no prose, no code fence.
@@ -495,7 +474,6 @@ the plate"); the place sub-task names only the target ("place it on the plate");
 - replace pronouns and bare "inside" by the noun they refer to;
 - any other action (turn on, open, close, push) is one sub-task;
 - between 1 and 8 sub-tasks, lowercase, in the order they are executed."""
-
 LLM_FEW_SHOT = (
     ("pick up the red cube and place it on the plate",
      ["pick up the red cube", "place it on the plate"]),
@@ -503,8 +481,7 @@ LLM_FEW_SHOT = (
      ["pick up the red cube", "place it in the tray",
       "pick up the blue cylinder", "place it in the tray"]),
     ("pick up the black bowl between the plate and the ramekin and place it on the plate",
-     ["pick up the black bowl between the plate and the ramekin",
-      "place it on the plate"]),
+     ["pick up the black bowl between the plate and the ramekin", "place it on the plate"]),
     ("turn on the stove and put the moka pot on it",
      ["turn on the stove", "pick up the moka pot", "place it on the stove"]),
     ("put the black bowl in the bottom drawer of the cabinet and close it",
@@ -531,17 +508,13 @@ def llm_messages(instruction: str) -> list[dict]:
 
 
 def parse_llm_reply(content: str, instruction: str) -> list[str]:
-    """An LLM reply -> its sub-tasks, or ValueError saying why it is refused.
-
-    Accepted: a JSON array (optionally inside one ```json fence) of 1..MAX_SUBTASKS non-empty
-    strings, each sharing a content word with the instruction (a reply about something else is
-    refused); returned lowercase, whitespace collapsed, no trailing period, like the rules'.
-    """
+    """An LLM reply -> its sub-tasks, or ValueError saying why it is refused: it must be a JSON
+    array (optionally in one ```json fence) of 1..MAX_SUBTASKS strings, each sharing a content
+    word with the instruction. They come back lowercase, like the rules' strings."""
     text = str(content).strip()
     fence = re.fullmatch(r"```(?:json)?\s*(.*?)\s*```", text, flags=re.S)
-    text = fence.group(1) if fence else text
     try:
-        subs = json.loads(text)
+        subs = json.loads(fence.group(1) if fence else text)
     except json.JSONDecodeError as e:
         raise ValueError(f"reply is not JSON ({e.msg}): {text[:80]!r}") from None
     if not isinstance(subs, list):
@@ -563,27 +536,21 @@ class LLMError(Exception):
 
 
 def chat_completion(cfg: LLMConfig, messages: list[dict]) -> str:
-    """POST messages to {url}/chat/completions (urllib only) -> choices[0].message.content.
-
-    Retries cfg.retries times, sleeping backoff_s * 2**k, after a timeout, a refused connection or
-    HTTP 408/429/5xx; any other HTTP error fails at once. Raises LLMError naming the cause.
-    """
-    url = cfg.url.rstrip("/")
-    url = url if url.endswith("/chat/completions") else url + "/chat/completions"
+    """POST to {url}/chat/completions (urllib only) -> choices[0].message.content. Retries after
+    a timeout, a refused connection or HTTP 408/429/5xx; raises LLMError naming the cause."""
+    url = cfg.url.rstrip("/").removesuffix("/chat/completions") + "/chat/completions"
     body = json.dumps({"model": cfg.model, "messages": messages, "temperature": 0.0,
                        "max_tokens": 256}).encode()
     headers = {"Content-Type": "application/json"}
     if cfg.api_key:
         headers["Authorization"] = f"Bearer {cfg.api_key}"
-    cause = ""
     for attempt in range(cfg.retries + 1):
-        if attempt:
-            time.sleep(cfg.backoff_s * 2 ** (attempt - 1))
+        time.sleep(cfg.backoff_s * 2 ** (attempt - 1) if attempt else 0)
         try:
             req = urllib.request.Request(url, data=body, headers=headers, method="POST")
             with urllib.request.urlopen(req, timeout=cfg.timeout_s) as resp:
-                reply = json.loads(resp.read().decode("utf-8", errors="replace"))
-            return reply["choices"][0]["message"]["content"]
+                return json.loads(resp.read().decode("utf-8", "replace"))["choices"][0][
+                    "message"]["content"]
         except urllib.error.HTTPError as e:
             cause = f"HTTP {e.code} from {url}"
             if e.code not in (408, 429) and e.code < 500:
@@ -598,17 +565,12 @@ def chat_completion(cfg: LLMConfig, messages: list[dict]) -> str:
 
 
 class LLMDecomposer:
-    """Decomposer backed by an OpenAI-compatible LLM, falling back to RuleDecomposer on failure.
-
-    Any failure (unreachable server, HTTP error, timeout, prose or malformed reply) warns with a
-    DecomposeWarning naming the cause, is kept in .fallbacks[instruction], and the rule-based
-    answer is returned: a dataset build never stops on the LLM.
-    """
+    """The paper's decomposer: an OpenAI-compatible LLM. On any failure it warns, keeps the cause
+    in .fallbacks[instruction] and answers with the rules: a dataset build never stops on it."""
 
     def __init__(self, cfg: LLMConfig, fallback: Decomposer | None = None):
-        self.cfg = cfg
-        self.fallback = fallback if fallback is not None else RuleDecomposer()
-        self.fallbacks: dict[str, str] = {}  # instruction -> why its last call fell back
+        self.cfg, self.fallback = cfg, fallback or RuleDecomposer()
+        self.fallbacks: dict[str, str] = {}
         self.name = f"llm:{cfg.model}"
 
     def decompose(self, instruction: str) -> list[str]:
@@ -625,12 +587,9 @@ class LLMDecomposer:
 
 
 class CachedDecomposer:
-    """Decomposes each instruction once and keeps the answers in a JSON file, for reruns.
-
-    File: {"format": 1, "decomposer": name, "entries": {instruction: [sub-task, ...]}}, written
-    atomically after every new entry; a cache of another decomposer is refused. An LLM's
-    fallback answers are not stored, so the next run asks the LLM again.
-    """
+    """Decomposes each instruction once, the answers kept in a JSON file for reruns:
+    {"format": 1, "decomposer": name, "entries": {instruction: [sub-task, ...]}}. A cache of
+    another decomposer is refused; an LLM's fallback answers are not kept (asked again)."""
 
     def __init__(self, inner: Decomposer, path: str | Path):
         self.inner, self.path = inner, Path(path)
@@ -648,15 +607,14 @@ class CachedDecomposer:
 
     def decompose(self, instruction: str) -> list[str]:
         key = check_instruction(instruction)
-        if key in self.entries:
-            return list(self.entries[key])
-        subs = self.inner.decompose(key)
-        if key in getattr(self.inner, "fallbacks", {}):
-            return subs                        # a fallback answer: ask the LLM again next run
-        self.entries[key] = list(subs)
-        write_atomic(self.path, json.dumps({"format": 1, "decomposer": self.name,
-                                            "entries": self.entries}, indent=1))
-        return subs
+        if key not in self.entries:
+            subs = self.inner.decompose(key)
+            if key in getattr(self.inner, "fallbacks", {}):
+                return subs
+            self.entries[key] = subs
+            write_atomic(self.path, json.dumps({"format": 1, "decomposer": self.name,
+                                                "entries": self.entries}, indent=1))
+        return list(self.entries[key])
 
 
 # ==============================================================================================
@@ -2017,11 +1975,15 @@ def load_policy(path: str | Path, device: str = "cpu", **kw) -> Policy:
 # CLI
 # ==============================================================================================
 def make_decomposer(args) -> Decomposer:
-    """Rules by default; the LLM when --llm-url / ACVLA_LLM_URL is set; cached with --cache."""
+    """Rules by default; the LLM when --llm-url or ACVLA_LLM_URL is set (flags win over the
+    environment: ACVLA_LLM_URL, ACVLA_LLM_MODEL, ACVLA_LLM_API_KEY); cached with --cache."""
+    env = os.environ
+    url = args.llm_url or env.get("ACVLA_LLM_URL", "")
     dec: Decomposer = RuleDecomposer()
-    if args.llm_url or args.llm_model or os.environ.get("ACVLA_LLM_URL"):
-        dec = LLMDecomposer(LLMConfig.from_env(args.llm_url, args.llm_model, args.llm_key,
-                                               timeout_s=args.llm_timeout))
+    if url or args.llm_model:
+        dec = LLMDecomposer(LLMConfig(url, args.llm_model or env.get("ACVLA_LLM_MODEL", ""),
+                                      args.llm_key or env.get("ACVLA_LLM_API_KEY", ""),
+                                      args.llm_timeout))
     return CachedDecomposer(dec, args.cache) if args.cache else dec
 
 
@@ -2229,8 +2191,8 @@ def llm_flags(q: argparse.ArgumentParser) -> None:
     q.add_argument("--llm-url", default=None, help="OpenAI-compatible base URL, e.g. "
                    "http://127.0.0.1:8000/v1 (env ACVLA_LLM_URL); default: the rule decomposer")
     q.add_argument("--llm-model", default=None, help="model name (env ACVLA_LLM_MODEL)")
-    q.add_argument("--llm-key", default=None, help="API key (env ACVLA_LLM_API_KEY or "
-                   "OPENAI_API_KEY; prefer the environment, flags show in `ps`)")
+    q.add_argument("--llm-key", default=None, help="API key (env ACVLA_LLM_API_KEY; prefer "
+                   "the environment, flags show in `ps`)")
     q.add_argument("--llm-timeout", type=float, default=30.0, help="seconds per LLM request")
     q.add_argument("--cache", default=None, help="JSON file of decompositions, read and "
                    "extended, so a dataset is decomposed once")
