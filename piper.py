@@ -1,57 +1,52 @@
 """piper.py: drive a real AgileX PIPER arm over CAN with a trained AC-VLA policy, safely.
 
 The paper's real-world results (Sec. 4.4, "Evaluation on Real-World Scene") run on a 6-DoF PIPER arm
-with a wrist camera and a third-person camera. This file runs a policy trained in this repository on
-your own PIPER with nothing but the standard library and numpy: no vendor SDK, no ROS. Everything
-about the wire format comes from AgileX's official SDK (piper_sdk 0.6.2, protocol "V2", firmware
->= V1.5-2) and its upstream docs; where those contradict each other the comment says which reading
-this file follows.
+with a wrist camera and a third-person camera. This shim runs a policy trained in this repository on
+your own PIPER with the standard library and numpy: no vendor SDK, no ROS. The wire format follows
+AgileX's SDK (piper_sdk 0.6.2, protocol "V2", firmware >= V1.5-2).
 
-Try it without hardware first (CPU only, a few seconds each):
+Without hardware first (CPU only, seconds each; the simulated arm starts at the ready pose):
 
-    python piper.py status --sim                                  # a simulated PIPER on an in-memory bus
-    python piper.py run --sim --ckpt demo --steps 40              # the control loop, built-in demo policy
-    python piper.py run --sim --ckpt demo --steps 3 --dry-run     # print the frames instead of sending
+    python piper.py status --sim
+    python piper.py run --sim --ckpt demo --steps 40             # the control loop, a built-in demo policy
+    python piper.py run --sim --ckpt demo --steps 3 --dry-run    # print the frames instead of sending
 
-Then on the arm (bring the CAN interface up once per boot; the PIPER talks at 1 Mbit/s):
+On the arm (bring the CAN interface up once per boot; the PIPER talks at 1 Mbit/s):
 
     sudo ip link set can0 up type can bitrate 1000000
-    python piper.py status --can can0                             # decoded feedback, printed once
-    python piper.py run --can can0 --ckpt CKPT --instruction "put the banana on the plate" --dry-run
-    python piper.py run --can can0 --ckpt CKPT --instruction "put the banana on the plate"
-    python piper.py run --slcan /dev/ttyACM0 --ckpt CKPT --instruction "..."   # serial (slcan) adapter
-    python piper.py estop --can can0                              # quick stop (0x150 01)
+    python piper.py status --can can0                            # decoded feedback, printed once
+    python piper.py ready --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30   # slowly, then confirmed
+    python piper.py run --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30 --ckpt CKPT \\
+        --instruction "put the banana on the plate" --third-cam /dev/video0 --wrist-cam /dev/video2
+    python piper.py estop --can can0                             # quick stop from a second terminal: THE ARM SINKS
 
 Tests: python -m pytest -q test_acvla.py -k piper
 
-The pipeline, one control step (default 10 Hz):
+One control step, at the checkpoint's control rate (20 Hz):
 
-    cameras (third, wrist) + feedback (ee_pose, gripper)
-        -> policy.act(obs, instruction) -> action (7,) = [dx dy dz (m), drx dry drz (rad), g (-1 open .. +1 close)]
-        -> action_to_targets: pose = measured pose + delta, gripper width = 0.07 m * (1 - g) / 2
-        -> limit_pose_target: clip into the workspace box, then to max_step_m / max_step_rad from the measured pose
-        -> PiperArm refuses if: disabled, error state, teach-input (master) arm, stale feedback, watchdog hold
-        -> rate limit -> one frame group, never cut by Ctrl-C: 0x151 (mode), 0x152-0x154 (pose), 0x159 (gripper)
+    cameras + feedback -> obs: images, fingertip pose and gripper opening in the simulator's world frame
+      -> policy.act(obs, instruction) -> a (7,) = [dx dy dz (m), drx dry drz (rad), g (<= 0 open, > 0 closed)]
+      -> held target (as the simulator): tip_w += a[:3], |step| <= max_speed / rate; rpy locked unless --free-rotation
+      -> world -> base: tip_b = Rz(yaw) tip_w + origin, R_flange = Rz(yaw) R(rpy_w) Rx(pi)
+      -> limits: tip in the box, within max_lead of the measured tip, wrist centre outside the keep-out cylinder
+      -> refused if: holding, stale feedback, joint feedback beyond a limit or jumping, error state, drivers off
+      -> one frame group that Ctrl-C cannot cut: 0x151 (mode), 0x152-0x154 (flange = tip - R z tool), 0x159
 
-Units everywhere: metres, radians, N*m, seconds (time.monotonic()). The wire uses 0.001 mm,
-0.001 degree and 0.001 N*m in big-endian int32/int16 fields; the codec converts, with explicit
-rounding, and an out-of-range value is an error, never a silent wrap.
+Units: metres, radians, N*m, seconds (time.monotonic()). The wire uses 0.001 mm, 0.001 degree and
+0.001 N*m in big-endian int32/int16 fields; an out-of-range value is an error, never a silent wrap.
+Poses are (x, y, z, rx, ry, rz) with R = Rz(rz) @ Ry(ry) @ Rx(rx), in the simulator and on the arm.
 
-Pose convention: the pose is the J6 flange in the base frame, (x, y, z, rx, ry, rz) with
-R = Rz(rz) @ Ry(ry) @ Rx(rx) (fixed-axis XYZ, as the SDK). The PIPER's rest pose (all joints 0) is
-x 56.1 mm, z 213.3 mm, ry 85 deg: close to the Euler singularity at ry = 90 deg, where rx and rz
-trade places. That is why steps are measured on the delta we add, not between two readings.
-
-Power notes that the SDK documents and this file respects: disabling (0x471 07 01) and resetting
-(0x150 02) remove motor power at once, so the arm falls. Neither ever happens implicitly here: a
-stop, a watchdog trip or Ctrl-C all *hold* the measured pose with the motors on.
+Stopping. Ctrl-C (or `kill -INT PID`) holds: the measured pose becomes the target, motors stay on,
+exit code 130. A quick stop (0x150 01, `estop`) does NOT hold: the arm sinks slowly under damping
+(SDK demo README; piper_sdk issue 66), so support it. SocketCAN lets `estop` run beside `run`; an
+slcan port belongs to one program, so there stop `run` itself (Ctrl-C or kill -INT). "Resume"
+(0x150 02) removes motor power and drops the arm: this file never sends it.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import errno
 import json
 import logging
@@ -74,40 +69,29 @@ import numpy as np
 
 log = logging.getLogger("piper")
 
-
 # =================================================================================================
-# 1. Constants and limits
+# 1. Constants
 # =================================================================================================
-
-PIPER_BITRATE = 1_000_000  # bit/s, classic CAN (no FD), 11-bit IDs, DLC always 8, big-endian fields
-
-# --- CAN IDs, host -> arm (protocol V2, un-shifted; see 0x470 for the ID offsets this file rejects)
-ID_MOTION_CTRL_1 = 0x150  # B0: 0x01 quick stop, 0x02 "resume" (= reset: motors lose power)
-ID_MODE = 0x151  # control mode, move mode, speed %, MIT flag
-ID_END_POSE = (0x152, 0x153, 0x154)  # Cartesian target X,Y / Z,RX / RY,RZ
+PIPER_BITRATE = 1_000_000  # bit/s, classic CAN, 11-bit IDs, DLC always 8, big-endian fields
+ID_MOTION_CTRL_1 = 0x150  # B0: 0x01 quick stop (the arm sinks), 0x02 "resume" (= reset: the arm drops)
+ID_MODE = 0x151  # control mode, move mode, speed %, MIT flag, dwell, installation
+ID_END_POSE = (0x152, 0x153, 0x154)  # flange target X,Y / Z,RX / RY,RZ
 ID_JOINTS = (0x155, 0x156, 0x157)  # joint target J1,J2 / J3,J4 / J5,J6
-ID_GRIPPER = 0x159  # gripper width, effort, enable / clear error
-ID_MASTER_SLAVE = 0x470  # teach-input (master) vs motion-output (slave) arm, ID offsets
+ID_GRIPPER = 0x159  # gripper width, effort, enable code
+ID_MASTER_SLAVE = 0x470  # teach-input (master) vs motion-output arm, ID offsets
 ID_ENABLE = 0x471  # motor enable / disable
-# --- CAN IDs, arm -> host
 ID_ARM_STATUS = 0x2A1
 ID_END_POSE_FB = (0x2A2, 0x2A3, 0x2A4)  # same layout as 0x152-0x154
 ID_JOINTS_FB = (0x2A5, 0x2A6, 0x2A7)  # same layout as 0x155-0x157
 ID_GRIPPER_FB = 0x2A8
-ID_MOTOR_HIGH_SPEED = tuple(range(0x251, 0x257))  # motor n = ID - 0x250: speed, current, position
-ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260: voltage, temps, enabled bit
-
-# Only a commander sends these. Hearing one means a second commander shares the bus (a teach-input
-# arm still cabled in, or another program), which would fight our targets.
+ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260: voltage, temperatures, enabled bit
+# Only a commander sends these: hearing one means a teach-input arm or another program shares the bus.
 COMMAND_IDS = frozenset(range(0x150, 0x160)) | {0x191, ID_MASTER_SLAVE, ID_ENABLE}
-# The feedback block moved by a 0x470 offset (0x2Ax -> 0x2Bx / 0x2Cx); the SDK decodes none of it.
-SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))
+SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))  # a 0x470 offset is set
 
-# --- 0x151 / 0x2A1 codes
-CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06
-MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02  # point-to-point (Cartesian), joint, Cartesian straight line
-MIT_OFF = 0x00  # 0x151 B3: position-velocity control (0xAD would be MIT / "high-follow")
-ARM_NORMAL = 0x00
+CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06  # 0x151 B0 / 0x2A1 B0
+MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02  # 0x151 B1 / 0x2A1 B2
+ARM_NORMAL, ARM_ESTOP = 0x00, 0x01  # 0x2A1 B1
 CTRL_MODE_NAMES = {0: "standby", 1: "CAN command control", 2: "teach", 3: "Ethernet", 4: "Wi-Fi",
                    5: "remote controller", 6: "linkage teach-input (master arm)", 7: "offline trajectory"}
 MOVE_MODE_NAMES = {0: "MOVE P", 1: "MOVE J", 2: "MOVE L", 3: "MOVE C", 4: "MOVE M", 5: "MOVE CPV"}
@@ -117,334 +101,175 @@ ARM_STATUS_NAMES = {
     0x07: "collision", 0x08: "over-speed while drag-teaching", 0x09: "joint status error",
     0x0A: "other error", 0x0B: "teach recording", 0x0C: "teach executing", 0x0D: "teach paused",
     0x0E: "main-board NTC over-temperature", 0x0F: "brake-resistor NTC over-temperature"}
-GRIPPER_STATUS_BITS = ("low supply voltage", "motor over-temperature", "driver over-current",
-                       "driver over-temperature", "sensor fault", "driver error", "driver enabled", "homed")
-MOTOR_STATUS_BITS = ("low voltage", "motor over-temperature", "over-current", "driver over-temperature",
-                     "collision protection tripped", "driver error", "driver enabled",
-                     "stall protection tripped")
+GRIPPER_FAULT_BITS = ("low supply voltage", "motor over-temperature", "driver over-current",
+                      "driver over-temperature", "sensor fault", "driver error")  # 0x2A8 B6 bits 0-5
+MOTOR_FAULT_BITS = ("low voltage", "motor over-temperature", "over-current", "driver over-temperature",
+                    "collision protection tripped", "driver error", "", "stall protection tripped")  # 0x26x B5
 ENABLED_BIT = 1 << 6  # bit 6 of 0x2A8 B6 and of 0x261-0x266 B5: driver enabled
 
-# --- SI <-> wire scales: wire = round(SI * scale)
 M_TO_WIRE = 1e6  # metres -> 0.001 mm (positions, gripper width)
-RAD_TO_WIRE = 180_000.0 / math.pi  # radians -> 0.001 degree (the SDK demos' x 57295.7795)
-NM_TO_WIRE = 1000.0  # N*m -> 0.001 N*m (gripper effort)
+RAD_TO_WIRE = 180_000.0 / math.pi  # radians -> 0.001 degree
+NM_TO_WIRE = 1000.0  # N*m -> 0.001 N*m
+POSE_SCALES = (M_TO_WIRE,) * 3 + (RAD_TO_WIRE,) * 3  # x y z rx ry rz
+# Largest |wire value| accepted; the SDK drops feedback beyond these as "abnormal data".
+WIRE_MAX_POSITION, WIRE_MAX_POSE_ANGLE = 1_000_000, 361_000  # 1 m, 361 deg
+WIRE_MAX_JOINT, WIRE_MAX_GRIPPER, WIRE_MAX_EFFORT = 360_000, 150_000, 5_000  # one turn, 150 mm, 5 N*m
 
-# --- Largest |wire value| the codec accepts. The SDK drops feedback beyond the first four as
-# "abnormal data", so a command beyond them is certainly a bug.
-WIRE_MAX_POSITION = 1_000_000  # 0.001 mm -> 1 m (the PIPER reaches about 0.63 m)
-WIRE_MAX_POSE_ANGLE = 361_000  # 0.001 deg -> 361 deg
-WIRE_MAX_JOINT = 360_000  # 0.001 deg -> one turn (the SDK filter is a loose 3000 deg; no joint passes 170)
-WIRE_MAX_GRIPPER = 150_000  # 0.001 mm -> 150 mm (the large gripper strokes 100 mm)
-WIRE_MAX_EFFORT = 5_000  # 0.001 N*m -> 5 N*m (the SDK validates 0x159 effort to 0..5000)
-
-# --- Mechanical limits documented in the SDK (piper_param_manager.py)
 JOINT_LIMITS_RAD = ((-2.6179, 2.6179), (0.0, 3.14), (-2.967, 0.0),
-                    (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6, (low, high)
-GRIPPER_OPEN_M = 0.07  # width of the standard (small) gripper fully open; the policy's -1
-MAX_JOINT_SPEED_RAD_S = 3.0  # ceiling of 0x474
-MOTOR_NM_PER_A = (1.18125, 1.18125, 1.18125, 0.95844, 0.95844, 0.95844)  # SDK cal_effort, motors 1-6
+                    (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6 (low, high), SDK table
+GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's opening range is the same 0..0.07 m
+TOOL_M = 0.145  # flange -> fingertip point along the flange z axis (the SDK demo's gripper, ~145 mm)
+WRIST_TO_FLANGE_M = 0.091  # J5/J6 wrist centre -> flange (SDK DH d6): the point whose radius the keep-out limits
+HAND_TO_FLANGE = np.diag([1.0, -1.0, -1.0])  # Rx(pi): the simulator's hand points its fingers along -z, the flange along +z
+SIM_HOME_W = (0.0, -0.02, 0.12)  # m, world: where the simulator's demos start (sim_tasks.HOME), the ready point
+SIM_BOX_B = (0.15, 0.55, -0.22, 0.22, 0.005, 0.30)  # the simulator's workspace in the default base frame (--sim)
 
-# --- Timing
 READ_POLL_S = 0.05  # the reader wakes this often even on a silent bus
 WATCHDOG_PERIOD_S = 0.02  # the watchdog checks 50 times a second
 ENABLE_RETRY_S = 0.01  # the SDK demo re-sends 0x471 every 10 ms until all drivers report enabled
-DRIVER_INFO_TIMEOUT_S = 1.0  # 0x261-0x266 come slower than the rest (rate undocumented; ~40 Hz inferred)
+DRIVER_INFO_TIMEOUT_S = 1.0  # 0x261-0x266 come slower than the rest (~40 Hz inferred)
 FOREIGN_COMMAND_WINDOW_S = 1.0  # refuse to move this long after hearing another commander
 
 
 class PiperError(Exception):
-    """Anything piper.py refuses or cannot do; the message says what to check."""
-
-
-class PiperConnectionError(PiperError):
-    """The interface, port or adapter is missing, misconfigured or busy."""
-
-
-class PiperTimeout(PiperError):
-    """The arm did not answer (feedback, enable, disable) in time."""
+    """Anything piper.py refuses or cannot do; the one-line message says what to check."""
 
 
 class SafetyError(PiperError):
-    """A command was refused by a safety check."""
-
-
-class WireRangeError(PiperError, ValueError):
-    """An SI value does not fit its wire field; raised instead of wrapping silently."""
-
-
-class DecodeError(PiperError, ValueError):
-    """A frame with a known ID is short or carries abnormal values."""
+    """A safety check refused a command; the run holds the arm."""
 
 
 # =================================================================================================
 # 2. Codec: pure functions between SI units and 8-byte frames
 # =================================================================================================
-
-
 class Frame(NamedTuple):
-    """One classic CAN frame. str() gives cansend syntax: `cansend can0 151#0100320000000000`."""
-
-    can_id: int
-    """11-bit identifier, 0x000..0x7FF"""
-    data: bytes
-    """payload, up to 8 bytes (every PIPER frame carries 8)"""
+    """One classic CAN frame; str() gives cansend syntax: `cansend can0 151#0100320000000000`."""
+    can_id: int  # 11-bit identifier
+    data: bytes  # payload, 8 bytes for every PIPER frame
 
     def __str__(self) -> str:
         return f"{self.can_id:03X}#{bytes(self.data).hex().upper()}"
 
 
 def to_wire(value: float, scale: float, limit: int, what: str, low: int | None = None) -> int:
-    """SI value -> wire integer: round(value * scale) (Python's round: nearest, ties to even), checked
-    to lie in [low, limit] (low defaults to -limit). Raises WireRangeError, never wraps."""
+    """SI value -> round(value * scale), checked to lie in [low (default -limit), limit]; never wraps."""
     v = float(value)
-    if not math.isfinite(v):
-        raise WireRangeError(f"{what} = {value!r} is not a finite number")
-    raw = round(v * scale)
+    raw = round(v * scale) if math.isfinite(v) else None
     low = -limit if low is None else low
-    if not low <= raw <= limit:
-        raise WireRangeError(f"{what} = {v:.6g} is outside its wire range [{low / scale:.6g}, {limit / scale:.6g}]")
+    if raw is None or not low <= raw <= limit:
+        raise PiperError(f"{what} = {v:.6g} is outside its wire range [{low / scale:.6g}, {limit / scale:.6g}]")
     return raw
 
 
-def _from_wire(raw: int, scale: float, limit: int, what: str, frame_id: int) -> float:
-    """Wire integer -> SI value; beyond the SDK's "abnormal data" threshold it is a DecodeError."""
-    if abs(raw) > limit:
-        raise DecodeError(f"0x{frame_id:03X}: {what} raw value {raw} is beyond the plausible {limit}")
-    return raw / scale
+def _pair_frames(ids: Sequence[int], values: Sequence[float], scales: Sequence[float], limits: Sequence[int],
+                 names: str) -> list[Frame]:
+    """Six SI values -> three frames of two int32 each (poses, joints; command and feedback alike)."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    if v.shape != (6,):
+        raise PiperError(f"{names} needs 6 values, got {v.size}")
+    raw = [to_wire(v[i], scales[i], limits[i], names.split()[i]) for i in range(6)]
+    return [Frame(ids[i], struct.pack(">ii", raw[2 * i], raw[2 * i + 1])) for i in range(3)]
 
 
-def _six(values: Sequence[float], what: str) -> list[float]:
-    v = [float(x) for x in np.asarray(values, dtype=float).reshape(-1)]
-    if len(v) != 6:
-        raise WireRangeError(f"{what} needs 6 values, got {len(v)}")
-    return v
-
-
-# --- host -> arm
+_POSE_LIMITS = (WIRE_MAX_POSITION,) * 3 + (WIRE_MAX_POSE_ANGLE,) * 3
 
 
 def encode_mode(move_mode: int, speed_pct: float) -> Frame:
-    """0x151: CAN command control in move mode MOVE_P / MOVE_J / MOVE_L at speed_pct (0..100 %).
+    """0x151: CAN command control in MOVE_P / MOVE_J / MOVE_L at speed_pct (0..100 %).
 
     >>> str(encode_mode(MOVE_P, 50))
     '151#0100320000000000'
     """
     if move_mode not in (MOVE_P, MOVE_J, MOVE_L):
-        raise WireRangeError(f"move_mode {move_mode!r} is not MOVE_P (0), MOVE_J (1) or MOVE_L (2); "
-                             "MOVE C / M / CPV need extra frames this shim does not send")
+        raise PiperError(f"move_mode {move_mode!r} is not MOVE_P (0), MOVE_J (1) or MOVE_L (2)")
     speed = to_wire(speed_pct, 1.0, 100, "speed_pct", low=0)
-    # B3 = 0x00 position-velocity mode, B4 dwell 0, B5 installation 0x00 = "not set" (as every SDK call).
-    return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, MIT_OFF, 0, 0, 0, 0]))
-
-
-def _pose_frames(ids: Sequence[int], pose: Sequence[float]) -> list[Frame]:
-    """Six pose values (x y z in m, rx ry rz in rad) -> three frames of two int32 each."""
-    v = _six(pose, "pose")
-    raw = [to_wire(v[i], M_TO_WIRE, WIRE_MAX_POSITION, name) for i, name in enumerate(("x", "y", "z"))]
-    raw += [to_wire(v[3 + i], RAD_TO_WIRE, WIRE_MAX_POSE_ANGLE, name) for i, name in enumerate(("rx", "ry", "rz"))]
-    return [Frame(ids[i], struct.pack(">ii", raw[2 * i], raw[2 * i + 1])) for i in range(3)]
-
-
-def _joint_frames(ids: Sequence[int], q: Sequence[float]) -> list[Frame]:
-    """Six joint angles (rad) -> three frames of two int32 (0.001 degree) each."""
-    v = _six(q, "joints")
-    raw = [to_wire(v[i], RAD_TO_WIRE, WIRE_MAX_JOINT, f"J{i + 1}") for i in range(6)]
-    return [Frame(ids[i], struct.pack(">ii", raw[2 * i], raw[2 * i + 1])) for i in range(3)]
+    # B3 0x00 position-velocity (0xAD would be MIT), B4 dwell 0, B5 installation 0x00 "not set" (as the SDK).
+    return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, 0, 0, 0, 0, 0]))
 
 
 def encode_end_pose(x: float, y: float, z: float, rx: float, ry: float, rz: float) -> list[Frame]:
-    """0x152-0x154: Cartesian target of the J6 flange (m, rad; R = Rz(rz) Ry(ry) Rx(rx)).
-    Acted on only in MOVE P / MOVE L after 0x151; always send all three, in this order."""
-    return _pose_frames(ID_END_POSE, (x, y, z, rx, ry, rz))
+    """0x152-0x154: flange target (m, rad), acted on in MOVE P / MOVE L; always all three, in order."""
+    return _pair_frames(ID_END_POSE, (x, y, z, rx, ry, rz), POSE_SCALES, _POSE_LIMITS, "x y z rx ry rz")
 
 
 def encode_joints(q: Sequence[float]) -> list[Frame]:
-    """0x155-0x157: joint target J1..J6 in rad (acted on only in MOVE J after 0x151)."""
-    return _joint_frames(ID_JOINTS, q)
+    """0x155-0x157: joint target J1..J6 (rad), acted on in MOVE J."""
+    return _pair_frames(ID_JOINTS, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
 
 
 def encode_gripper(width_m: float, effort_nm: float, enable: bool = True, clear_error: bool = False) -> Frame:
-    """0x159: gripper opening (m, 0 = closed) with an effort limit (N*m, 0..5).
-
-    B6 code: 0x00 disable, 0x01 enable, 0x02 disable + clear error, 0x03 enable + clear error.
-    The SDK's English byte table says 0.001 degree; its API and Chinese docs say 0.001 mm (used here).
+    """0x159: opening (m, 0 closed) with an effort limit (N*m, 0..5). B6: bit 0 enable, bit 1 clear error
+    (the SDK's English table says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
 
     >>> str(encode_gripper(0.050, 1.0))
     '159#0000C35003E80100'
     """
     width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m", low=0)
     effort = to_wire(effort_nm, NM_TO_WIRE, WIRE_MAX_EFFORT, "gripper effort_nm", low=0)
-    code = (0x01 if enable else 0x00) | (0x02 if clear_error else 0x00)
-    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, code, 0x00))  # B7 0xAE would set zero
+    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, int(enable) | 2 * int(clear_error), 0))
 
 
 def encode_enable(on: bool) -> Frame:
-    """0x471: enable (07 02) or disable (07 01) all motors. Disabling removes power: the arm falls.
-
-    Motor byte 7: the byte table calls it "gripper", the SDK's API and every SDK call use it as
-    "all motors" (0xFF would be joints + gripper); this file sends 7, like the SDK.
-    """
+    """0x471 07 02 enable / 07 01 disable all motors (7 = "all", as every SDK call sends it).
+    Disabling removes power: the arm drops."""
     return Frame(ID_ENABLE, bytes([0x07, 0x02 if on else 0x01, 0, 0, 0, 0, 0, 0]))
 
 
 def encode_estop() -> Frame:
-    """0x150 B0 = 0x01: quick stop. To move again the SDK needs a reset and two enables."""
+    """0x150 01, quick stop: the motors stop holding and the arm SINKS slowly under damping."""
     return Frame(ID_MOTION_CTRL_1, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
 
 
 def encode_reset() -> Frame:
-    """0x150 B0 = 0x02, the SDK's "resume" and ResetPiper: clears errors, and the motors lose power at
-    once, so THE ARM FALLS. Support it first. Also needed after teach, MIT or master/slave modes."""
+    """0x150 02, the SDK's "resume" / ResetPiper: clears errors and removes motor power: THE ARM DROPS."""
     return Frame(ID_MOTION_CTRL_1, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))
 
 
 def encode_master_slave(motion_output: bool = True) -> Frame:
-    """0x470: make the arm a motion-output (slave, normal: 0xFC) or teach-input (master: 0xFA) arm,
-    with no ID offsets. A policy needs a motion-output arm; a teach-input arm ignores commands."""
+    """0x470 FC (motion-output, normal) or FA (teach-input, ignores commands), no ID offsets."""
     return Frame(ID_MASTER_SLAVE, bytes([0xFC if motion_output else 0xFA, 0, 0, 0, 0, 0, 0, 0]))
 
 
-# --- arm -> host (the simulated arm and the tests need these; a real arm produces them)
-
+# --- arm -> host: the dataclasses, decode(), and the encoders the simulated arm uses to answer
 
 @dataclass(frozen=True)
 class ArmStatus:
     """0x2A1: what the arm controller is doing."""
-
-    ctrl_mode: int
-    """0 standby, 1 CAN command control, 2 teach, ..., 6 linkage teach-input (master), 7 offline trajectory"""
-    arm_status: int
-    """0x00 normal; 0x01 e-stop, 0x07 collision, ... (ARM_STATUS_NAMES)"""
-    mode_feed: int
-    """current move mode: 0 MOVE P, 1 MOVE J, 2 MOVE L, 3 MOVE C, 4 MOVE M, 5 MOVE CPV"""
-    teach_status: int
-    """drag-teach state, the codes of 0x150 B2 (0 off)"""
-    motion_status: int
-    """0 at target, 1 not yet at target (the SDK's enum name for 1, "failed", is misleading)"""
-    trajectory_num: int
-    """index of the current offline-trajectory point"""
-    err_code: int
-    """u16: bits 8-13 = J1-J6 angle over limit, bits 0-5 = J1-J6 communication error"""
-
-    @property
-    def angle_limit_joints(self) -> list[int]:
-        """Joints (1..6) that report their angle over the limit."""
-        return [j + 1 for j in range(6) if self.err_code >> (8 + j) & 1]
+    ctrl_mode: int  # 0 standby, 1 CAN command control, ..., 6 linkage teach-input (CTRL_MODE_NAMES)
+    arm_status: int  # 0x00 normal, 0x01 e-stop, 0x07 collision, ... (ARM_STATUS_NAMES)
+    mode_feed: int  # move mode in force: 0 MOVE P, 1 MOVE J, 2 MOVE L, ...
+    teach_status: int  # drag-teach state (0 off)
+    motion_status: int  # 0 at target, 1 not yet at target
+    trajectory_num: int  # offline-trajectory point index
+    err_code: int  # u16: bits 8-13 J1-J6 angle over limit, bits 0-5 J1-J6 communication error
 
     @property
     def comm_error_joints(self) -> list[int]:
-        """Joints (1..6) that report a communication error."""
         return [j + 1 for j in range(6) if self.err_code >> j & 1]
 
+    @property
+    def angle_limit_joints(self) -> list[int]:
+        return [j + 1 for j in range(6) if self.err_code >> (8 + j) & 1]
+
     def describe(self) -> str:
-        return (f"{CTRL_MODE_NAMES.get(self.ctrl_mode, f'ctrl_mode {self.ctrl_mode}')}, "
-                f"{ARM_STATUS_NAMES.get(self.arm_status, f'arm_status 0x{self.arm_status:02X}')}, "
-                f"{MOVE_MODE_NAMES.get(self.mode_feed, f'mode {self.mode_feed}')}, "
-                f"{'at target' if self.motion_status == 0 else 'moving'}")
+        return (f"{CTRL_MODE_NAMES.get(self.ctrl_mode, self.ctrl_mode)}, "
+                f"{ARM_STATUS_NAMES.get(self.arm_status, hex(self.arm_status))}, "
+                f"{MOVE_MODE_NAMES.get(self.mode_feed, self.mode_feed)}, {'moving' if self.motion_status else 'at target'}")
 
 
-@dataclass(frozen=True)
-class EndPosePart:
-    """0x152-0x154 (command) or 0x2A2-0x2A4 (feedback): two of the six pose values."""
-
-    first_axis: int
-    """index of values[0] in (x, y, z, rx, ry, rz): 0, 2 or 4"""
+class Part(NamedTuple):
+    """0x2A2-0x2A4 (kind "ee_pose", flange x y z m / rx ry rz rad) or 0x2A5-0x2A7 ("joints", rad)."""
+    kind: str
+    first: int  # index of values[0] in the six: 0, 2 or 4
     values: tuple[float, float]
-    """metres for x/y/z, radians for rx/ry/rz"""
-    feedback: bool
-    """True for 0x2A2-0x2A4 (arm -> host), False for 0x152-0x154 (a command)"""
-
-
-@dataclass(frozen=True)
-class JointPart:
-    """0x155-0x157 (command) or 0x2A5-0x2A7 (feedback): two of the six joint angles."""
-
-    first_joint: int
-    """index of values[0] in J1..J6: 0, 2 or 4"""
-    values: tuple[float, float]
-    """radians"""
-    feedback: bool
-    """True for 0x2A5-0x2A7 (arm -> host), False for 0x155-0x157 (a command)"""
-
-
-@dataclass(frozen=True)
-class ModeCommand:
-    """0x151 as decoded (a teach-input arm sends it; so do we)."""
-
-    ctrl_mode: int
-    """0x01 CAN command control"""
-    move_mode: int
-    """MOVE_P, MOVE_J, MOVE_L, ..."""
-    speed_pct: int
-    """0..100"""
-    mit_mode: int
-    """0x00 position-velocity, 0xAD MIT / high-follow"""
-    installation: int
-    """0x00 not set, 0x01 upright, 0x02 / 0x03 side-mounted"""
-
-
-@dataclass(frozen=True)
-class MotionCtrl1:
-    """0x150 as decoded."""
-
-    emergency_stop: int
-    """0x00 no-op, 0x01 quick stop, 0x02 resume (= reset, motors lose power)"""
-    trajectory: int
-    """trajectory command (0 off)"""
-    drag_teach: int
-    """drag-teach command (0 off)"""
-
-
-@dataclass(frozen=True)
-class GripperCommand:
-    """0x159 as decoded."""
-
-    width_m: float
-    """target opening, metres"""
-    effort_nm: float
-    """effort limit, N*m"""
-    enable: bool
-    """B6 bit 0"""
-    clear_error: bool
-    """B6 bit 1"""
-    set_zero: bool
-    """B7 == 0xAE: take the current position as zero"""
-
-
-@dataclass(frozen=True)
-class EnableCommand:
-    """0x471 as decoded."""
-
-    motor: int
-    """1..6 one joint, 7 all (as the SDK uses it), 0xFF all + gripper"""
-    enable: bool
-    """True for 0x02 (enable), False for 0x01 (disable)"""
-
-
-@dataclass(frozen=True)
-class MasterSlaveConfig:
-    """0x470 as decoded."""
-
-    role: int
-    """0xFA teach-input (master), 0xFC motion-output (slave), 0x00 no-op"""
-    feedback_offset: int
-    """0x00, 0x10 (0x2Ax -> 0x2Bx) or 0x20 (-> 0x2Cx)"""
-    ctrl_offset: int
-    """0x00, 0x10 (0x15x -> 0x16x) or 0x20 (-> 0x17x)"""
-    target_offset: int
-    """offset of the target IDs a master sends in linkage mode"""
 
 
 @dataclass(frozen=True)
 class GripperFeedback:
-    """0x2A8: gripper opening, effort and driver status."""
-
+    """0x2A8: opening (m), effort (N*m, signed in feedback), status bits (bit 6 enabled)."""
     width_m: float
-    """opening, metres"""
     effort_nm: float
-    """effort, N*m (signed in feedback, unsigned in the command)"""
     status_bits: int
-    """GRIPPER_STATUS_BITS; bit 6 = driver enabled"""
 
     @property
     def enabled(self) -> bool:
@@ -452,44 +277,18 @@ class GripperFeedback:
 
     @property
     def faults(self) -> list[str]:
-        return [name for bit, name in enumerate(GRIPPER_STATUS_BITS) if bit < 6 and self.status_bits >> bit & 1]
-
-
-@dataclass(frozen=True)
-class MotorHighSpeed:
-    """0x251-0x256: one joint driver's fast feedback."""
-
-    motor: int
-    """1..6"""
-    speed_rad_s: float
-    """motor speed, rad/s"""
-    current_a: float
-    """motor current, A (decoded signed, as the SDK does, though documented u16)"""
-    position_raw: int
-    """motor position as sent; the SDK gives its unit as "rad" on an int32 (probably 0.001 rad), so it stays raw"""
-
-    @property
-    def effort_nm(self) -> float:
-        """Joint torque estimate, N*m (SDK cal_effort). Firmware <= 1.8-2 needs x4 on J1-J3, not applied."""
-        return self.current_a * MOTOR_NM_PER_A[self.motor - 1]
+        return [n for b, n in enumerate(GRIPPER_FAULT_BITS) if self.status_bits >> b & 1]
 
 
 @dataclass(frozen=True)
 class MotorLowSpeed:
     """0x261-0x266: one joint driver's slow feedback."""
-
-    motor: int
-    """1..6"""
+    motor: int  # 1..6
     bus_voltage_v: float
-    """driver supply voltage, V"""
     driver_temp_c: float
-    """driver temperature, deg C"""
     motor_temp_c: float
-    """motor temperature, deg C"""
-    status_bits: int
-    """MOTOR_STATUS_BITS; bit 6 = driver enabled (what the SDK's EnablePiper reads)"""
+    status_bits: int  # bit 6 = driver enabled (what the SDK's EnablePiper reads)
     bus_current_a: float
-    """bus current, A (0 on the joints without a sensor)"""
 
     @property
     def enabled(self) -> bool:
@@ -497,129 +296,82 @@ class MotorLowSpeed:
 
     @property
     def faults(self) -> list[str]:
-        return [name for bit, name in enumerate(MOTOR_STATUS_BITS) if bit != 6 and self.status_bits >> bit & 1]
+        return [n for b, n in enumerate(MOTOR_FAULT_BITS) if n and self.status_bits >> b & 1]
 
 
 def encode_arm_status(s: ArmStatus) -> Frame:
-    """0x2A1 from an ArmStatus (six u8, then err_code as u16)."""
     return Frame(ID_ARM_STATUS, struct.pack(">6BH", s.ctrl_mode, s.arm_status, s.mode_feed, s.teach_status,
                                             s.motion_status, s.trajectory_num, s.err_code))
 
 
 def encode_end_pose_feedback(pose: Sequence[float]) -> list[Frame]:
-    """0x2A2-0x2A4 from a pose (x y z m, rx ry rz rad)."""
-    return _pose_frames(ID_END_POSE_FB, pose)
+    return _pair_frames(ID_END_POSE_FB, pose, POSE_SCALES, _POSE_LIMITS, "x y z rx ry rz")
 
 
 def encode_joint_feedback(q: Sequence[float]) -> list[Frame]:
-    """0x2A5-0x2A7 from six joint angles (rad)."""
-    return _joint_frames(ID_JOINTS_FB, q)
+    return _pair_frames(ID_JOINTS_FB, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
 
 
 def encode_gripper_feedback(width_m: float, effort_nm: float, status_bits: int) -> Frame:
     """0x2A8: opening i32 (0.001 mm), effort i16 (0.001 N*m), status u8, one reserved byte."""
     width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m")
-    effort = to_wire(effort_nm, NM_TO_WIRE, 32767, "gripper effort_nm")
-    return Frame(ID_GRIPPER_FB, struct.pack(">ihBx", width, effort, status_bits))
-
-
-def encode_motor_high_speed(motor: int, speed_rad_s: float, current_a: float, position_raw: int) -> Frame:
-    """0x250 + motor: speed i16 (0.001 rad/s), current i16 (0.001 A), position i32 (raw)."""
-    speed = to_wire(speed_rad_s, 1000.0, 32767, "motor speed_rad_s")
-    current = to_wire(current_a, 1000.0, 32767, "motor current_a")
-    return Frame(0x250 + motor, struct.pack(">hhi", speed, current, int(position_raw)))
+    return Frame(ID_GRIPPER_FB, struct.pack(">ihBx", width, to_wire(effort_nm, NM_TO_WIRE, 32767, "effort"),
+                                            status_bits))
 
 
 def encode_motor_low_speed(motor: int, bus_voltage_v: float, driver_temp_c: float, motor_temp_c: float,
                            status_bits: int, bus_current_a: float) -> Frame:
-    """0x260 + motor: voltage u16 (0.1 V), driver temp i16 (1 C), motor temp i8 (1 C), status u8,
-    bus current u16 (0.001 A)."""
-    volts = to_wire(bus_voltage_v, 10.0, 65535, "bus_voltage_v", low=0)
-    t_drv = to_wire(driver_temp_c, 1.0, 32767, "driver_temp_c")
-    t_mot = to_wire(motor_temp_c, 1.0, 127, "motor_temp_c")
-    amps = to_wire(bus_current_a, 1000.0, 65535, "bus_current_a", low=0)
-    return Frame(0x260 + motor, struct.pack(">HhbBH", volts, t_drv, t_mot, status_bits, amps))
-
-
-KNOWN_IDS = (frozenset((ID_MOTION_CTRL_1, ID_MODE, *ID_END_POSE, *ID_JOINTS, ID_GRIPPER, ID_MASTER_SLAVE,
-                        ID_ENABLE, ID_ARM_STATUS, *ID_END_POSE_FB, *ID_JOINTS_FB, ID_GRIPPER_FB))
-             | frozenset(ID_MOTOR_HIGH_SPEED) | frozenset(ID_MOTOR_LOW_SPEED))
+    """0x260 + motor: voltage u16 (0.1 V), driver temp i16 (C), motor temp i8 (C), status u8, current u16 (mA)."""
+    return Frame(0x260 + motor, struct.pack(
+        ">HhbBH", to_wire(bus_voltage_v, 10.0, 65535, "volts", 0), to_wire(driver_temp_c, 1.0, 32767, "t_drv"),
+        to_wire(motor_temp_c, 1.0, 127, "t_mot"), status_bits, to_wire(bus_current_a, 1000.0, 65535, "amps", 0)))
 
 
 def decode(frame: Frame):
-    """One frame -> its dataclass, in SI units. None for an ID this file does not know (0x476
-    acknowledgements, 0x4AF firmware replies, shifted IDs, other devices). DecodeError for a known
-    ID that is short or carries values the SDK would drop as abnormal.
+    """A feedback frame -> ArmStatus / Part / GripperFeedback / MotorLowSpeed in SI units; None for an
+    ID this shim does not read; PiperError for a short frame or one the SDK would drop as abnormal.
 
     >>> decode(Frame(0x2A5, bytes.fromhex("00002710ffffb1e0")))  # J1 = 10 deg, J2 = -20 deg
-    JointPart(first_joint=0, values=(0.17453292519943295, -0.3490658503988659), feedback=True)
+    Part(kind='joints', first=0, values=(0.17453292519943295, -0.3490658503988659))
     """
     cid, data = frame.can_id, bytes(frame.data)
-    if cid not in KNOWN_IDS:
+    pose, joints = cid in ID_END_POSE_FB, cid in ID_JOINTS_FB
+    if not (pose or joints or cid in (ID_ARM_STATUS, ID_GRIPPER_FB) or cid in ID_MOTOR_LOW_SPEED):
         return None
     if len(data) != 8:
-        raise DecodeError(f"0x{cid:03X}: expected 8 data bytes, got {len(data)}")
+        raise PiperError(f"0x{cid:03X}: expected 8 data bytes, got {len(data)}")
     if cid == ID_ARM_STATUS:
         return ArmStatus(*struct.unpack(">6BH", data))
-    if cid in ID_END_POSE or cid in ID_END_POSE_FB:
-        part = (ID_END_POSE.index(cid) if cid in ID_END_POSE else ID_END_POSE_FB.index(cid))
-        a, b = struct.unpack(">ii", data)
-        if part == 0:  # x, y
-            values = (_from_wire(a, M_TO_WIRE, WIRE_MAX_POSITION, "x", cid),
-                      _from_wire(b, M_TO_WIRE, WIRE_MAX_POSITION, "y", cid))
-        elif part == 1:  # z, rx
-            values = (_from_wire(a, M_TO_WIRE, WIRE_MAX_POSITION, "z", cid),
-                      _from_wire(b, RAD_TO_WIRE, WIRE_MAX_POSE_ANGLE, "rx", cid))
-        else:  # ry, rz
-            values = (_from_wire(a, RAD_TO_WIRE, WIRE_MAX_POSE_ANGLE, "ry", cid),
-                      _from_wire(b, RAD_TO_WIRE, WIRE_MAX_POSE_ANGLE, "rz", cid))
-        return EndPosePart(2 * part, values, feedback=cid in ID_END_POSE_FB)
-    if cid in ID_JOINTS or cid in ID_JOINTS_FB:
-        part = (ID_JOINTS.index(cid) if cid in ID_JOINTS else ID_JOINTS_FB.index(cid))
-        a, b = struct.unpack(">ii", data)
-        values = (_from_wire(a, RAD_TO_WIRE, WIRE_MAX_JOINT, f"J{2 * part + 1}", cid),
-                  _from_wire(b, RAD_TO_WIRE, WIRE_MAX_JOINT, f"J{2 * part + 2}", cid))
-        return JointPart(2 * part, values, feedback=cid in ID_JOINTS_FB)
+    if pose or joints:
+        part = (ID_END_POSE_FB if pose else ID_JOINTS_FB).index(cid)
+        scales = POSE_SCALES[2 * part:2 * part + 2] if pose else (RAD_TO_WIRE,) * 2
+        limits = _POSE_LIMITS[2 * part:2 * part + 2] if pose else (WIRE_MAX_JOINT,) * 2
+        raw = struct.unpack(">ii", data)
+        if any(abs(r) > lim for r, lim in zip(raw, limits)):
+            raise PiperError(f"0x{cid:03X}: raw values {raw} are beyond the plausible {limits}")
+        return Part("ee_pose" if pose else "joints", 2 * part, (raw[0] / scales[0], raw[1] / scales[1]))
     if cid == ID_GRIPPER_FB:
         width, effort, bits = struct.unpack(">ihBx", data)
         if width > WIRE_MAX_GRIPPER:  # the SDK filters only the top end; a slightly negative width is real
-            raise DecodeError(f"0x2A8: gripper width raw value {width} is beyond the plausible {WIRE_MAX_GRIPPER}")
+            raise PiperError(f"0x2A8: gripper width raw value {width} is beyond the plausible {WIRE_MAX_GRIPPER}")
         return GripperFeedback(width / M_TO_WIRE, effort / NM_TO_WIRE, bits)
-    if cid in ID_MOTOR_HIGH_SPEED:
-        speed, current, position = struct.unpack(">hhi", data)
-        return MotorHighSpeed(cid - 0x250, speed / 1000.0, current / 1000.0, position)
-    if cid in ID_MOTOR_LOW_SPEED:
-        volts, t_drv, t_mot, bits, amps = struct.unpack(">HhbBH", data)
-        return MotorLowSpeed(cid - 0x260, volts / 10.0, float(t_drv), float(t_mot), bits, amps / 1000.0)
-    if cid == ID_MODE:
-        return ModeCommand(*data[:5])  # B5 installation is read too (the SDK's decoder skips it)
-    if cid == ID_MOTION_CTRL_1:
-        return MotionCtrl1(*data[:3])
-    if cid == ID_GRIPPER:
-        width, effort, code, zero = struct.unpack(">iHBB", data)
-        return GripperCommand(width / M_TO_WIRE, effort / NM_TO_WIRE, bool(code & 1), bool(code & 2), zero == 0xAE)
-    if cid == ID_ENABLE:
-        if data[1] not in (0x01, 0x02):
-            raise DecodeError(f"0x471: B1 must be 0x01 (disable) or 0x02 (enable), got 0x{data[1]:02X}")
-        return EnableCommand(data[0], data[1] == 0x02)
-    if cid == ID_MASTER_SLAVE:
-        return MasterSlaveConfig(*data[:4])
-    raise AssertionError(f"0x{cid:03X} is in KNOWN_IDS but has no decoder")  # pragma: no cover
+    volts, t_drv, t_mot, bits, amps = struct.unpack(">HhbBH", data)
+    return MotorLowSpeed(cid - 0x260, volts / 10.0, float(t_drv), float(t_mot), bits, amps / 1000.0)
 
 
 # =================================================================================================
 # 3. Transports: SocketCAN, slcan serial, python-can (optional), in-memory
 # =================================================================================================
-# Every transport has the same three methods, and `name` for messages. recv() returns None when
-# nothing arrived within timeout_s (or when it read something that is not a data frame).
-
+# recv(timeout_s) -> (frame, arrival time in time.monotonic() seconds), or None when nothing arrived.
+# The arrival time comes from the kernel or the read, not from when the reader got round to it, so a
+# backlog behind a busy policy is never mistaken for fresh feedback.
 
 class Transport(Protocol):
     name: str
 
     def send(self, frame: Frame) -> None: ...
 
-    def recv(self, timeout_s: float) -> Frame | None: ...
+    def recv(self, timeout_s: float) -> tuple[Frame, float] | None: ...
 
     def close(self) -> None: ...
 
@@ -629,65 +381,60 @@ def _check_frame(frame: Frame) -> None:
         raise ValueError(f"not a classic 11-bit CAN frame: id 0x{frame.can_id:X}, {len(frame.data)} bytes")
 
 
-# --- SocketCAN (Linux kernel CAN, standard library only)
+def _wall_to_monotonic(t_wall: float) -> float:
+    now_wall, now = time.time(), time.monotonic()
+    return now - (now_wall - t_wall) if 0 <= now_wall - t_wall < 1.0 else now  # an odd clock: take "now"
 
+
+# --- SocketCAN (Linux kernel CAN, standard library only)
 _CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: u32 can_id, u8 dlc, 3 pad bytes, 8 data bytes
-CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
-CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
-ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN (or vcan) interface
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG, CAN_EFF_MASK, CAN_SFF_MASK = 0x80000000, 0x40000000, 0x20000000, 0x1FFFFFFF, 0x7FF
+ARPHRD_CAN, SIOCGSTAMP = 280, 0x8906  # /sys/class/net/<if>/type of a CAN interface; ioctl: kernel rx time
 
 
 def pack_socketcan(frame: Frame) -> bytes:
-    """Frame -> the 16-byte struct can_frame the kernel expects (standard ID)."""
     _check_frame(frame)
-    data = bytes(frame.data)
-    return _CAN_FRAME.pack(frame.can_id, len(data), data.ljust(8, b"\x00"))
+    return _CAN_FRAME.pack(frame.can_id, len(frame.data), bytes(frame.data).ljust(8, b"\x00"))
 
 
 def unpack_socketcan(raw: bytes) -> Frame | None:
-    """16-byte struct can_frame -> Frame; None for error and remote frames. An extended ID keeps its
-    29 bits (the SDK decodes on the ID alone, ignoring the flag)."""
+    """16-byte struct can_frame -> Frame; None for error and remote frames (extended IDs keep 29 bits)."""
     can_id, dlc, data = _CAN_FRAME.unpack(raw[:_CAN_FRAME.size])
     if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG):
         return None
-    can_id &= CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK
-    return Frame(can_id, data[:min(dlc, 8)])
+    return Frame(can_id & (CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK), data[:min(dlc, 8)])
 
 
 def _read_can_bitrate(channel: str) -> int | None:
-    """Bitrate of a SocketCAN interface from `ip -details -json link show`; None when unknown (no `ip`, vcan)."""
+    """Bitrate from `ip -details -json link show`; None when unknown (no `ip`, vcan)."""
     try:
-        out = subprocess.run(["ip", "-details", "-json", "link", "show", channel],
-                             capture_output=True, text=True, timeout=2.0)
+        out = subprocess.run(["ip", "-details", "-json", "link", "show", channel], capture_output=True, text=True,
+                             timeout=2.0)
         return int(json.loads(out.stdout)[0]["linkinfo"]["info_data"]["bittiming"]["bitrate"])
     except (OSError, subprocess.TimeoutExpired, ValueError, KeyError, IndexError, TypeError):
         return None
 
 
 def check_can_interface(channel: str, bitrate: int = PIPER_BITRATE, sysfs_net: str = "/sys/class/net") -> None:
-    """Raise PiperConnectionError, with the command that fixes it, unless `channel` is a CAN
-    interface that is up at `bitrate` (the SDK's JudgeCanInfo checks the same three things)."""
-    path = os.path.join(sysfs_net, channel)
-    up_cmd = f"sudo ip link set {channel} up type can bitrate {bitrate}"
+    """PiperError with the fixing command unless `channel` is a CAN interface, up, at `bitrate`."""
+    path, up_cmd = os.path.join(sysfs_net, channel), f"sudo ip link set {channel} up type can bitrate {bitrate}"
     if not os.path.isdir(path):
-        raise PiperConnectionError(
-            f"no network interface {channel!r}: plug in the USB-CAN adapter and check that `ip link show` "
-            f"lists it (AgileX's can_activate.sh names it can0), then `{up_cmd}`")
+        raise PiperError(f"no network interface {channel!r}: plug in the USB-CAN adapter, check `ip link show`, "
+                         f"then `{up_cmd}`")
     with open(os.path.join(path, "type")) as f:
         if int(f.read().strip()) != ARPHRD_CAN:
-            raise PiperConnectionError(f"{channel!r} is not a CAN interface (see `ip link show {channel}`)")
+            raise PiperError(f"{channel!r} is not a CAN interface (see `ip link show {channel}`)")
     with open(os.path.join(path, "flags")) as f:
         if not int(f.read().strip(), 16) & 0x1:  # IFF_UP
-            raise PiperConnectionError(f"CAN interface {channel!r} is down: `{up_cmd}`")
+            raise PiperError(f"CAN interface {channel!r} is down: `{up_cmd}`")
     actual = _read_can_bitrate(channel)
     if actual is not None and actual != bitrate:
-        raise PiperConnectionError(
-            f"{channel} runs at {actual} bit/s but the PIPER needs {bitrate}: `sudo ip link set {channel} down && "
-            f"{up_cmd}`")
+        raise PiperError(f"{channel} runs at {actual} bit/s but the PIPER needs {bitrate}: "
+                         f"`sudo ip link set {channel} down && {up_cmd}`")
 
 
 class SocketCANBus:
-    """SocketCAN through the standard library (socket.AF_CAN, CAN_RAW). Linux only."""
+    """SocketCAN through socket.AF_CAN (Linux). Several programs may open one interface at once."""
 
     def __init__(self, channel: str = "can0", bitrate: int = PIPER_BITRATE, check: bool = True):
         self.name = f"SocketCAN {channel}"
@@ -695,188 +442,131 @@ class SocketCANBus:
             check_can_interface(channel, bitrate)
         try:
             self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        except (AttributeError, OSError) as e:
-            raise PiperConnectionError(
-                f"this system has no SocketCAN ({e}); on Linux load it with `sudo modprobe can_raw`, "
-                "elsewhere use --slcan PORT or --python-can INTERFACE:CHANNEL") from e
-        try:
             self._sock.bind((channel,))
-        except OSError as e:
-            self._sock.close()
-            raise PiperConnectionError(
-                f"cannot open CAN interface {channel!r} ({e}); check `ip link show {channel}`") from e
+        except (AttributeError, OSError) as e:
+            raise PiperError(f"cannot open SocketCAN {channel!r} ({e}); elsewhere than Linux use --slcan or "
+                             "--python-can") from e
 
     def send(self, frame: Frame) -> None:
         try:
             self._sock.send(pack_socketcan(frame))
         except OSError as e:
             if e.errno == errno.ENOBUFS:  # the TX queue fills when no node acknowledges our frames
-                raise PiperConnectionError(
-                    f"{self.name}: transmit queue full, nobody acknowledges the frames. Check that the arm is "
-                    f"powered, the CAN-H/CAN-L wiring, and the bitrate ({PIPER_BITRATE}); "
-                    "`ip -details -statistics link show` shows BUS-OFF if so") from e
+                raise PiperError(f"{self.name}: transmit queue full, nobody acknowledges: check the arm's power, "
+                                 "CAN-H/CAN-L wiring and bitrate (`ip -details -statistics link show`)") from e
             raise
 
-    def recv(self, timeout_s: float) -> Frame | None:
-        ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout_s))
-        return unpack_socketcan(self._sock.recv(_CAN_FRAME.size)) if ready else None
+    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
+        if not select.select([self._sock], [], [], max(0.0, timeout_s))[0]:
+            return None
+        frame = unpack_socketcan(self._sock.recv(_CAN_FRAME.size))
+        try:
+            import fcntl  # Unix only, like SocketCAN
+            sec, usec = struct.unpack("@ll", fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(16)))
+            t = _wall_to_monotonic(sec + usec * 1e-6)
+        except OSError:
+            t = time.monotonic()
+        return (frame, t) if frame else None
 
     def close(self) -> None:
         self._sock.close()
 
 
-# --- slcan (a USB serial CAN adapter speaking the Lawicel ASCII protocol, e.g. CANable)
-
+# --- slcan (a USB serial CAN adapter speaking the Lawicel ASCII protocol, e.g. CANable), stdlib tty only
 SLCAN_BITRATE_CODES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3", 125_000: b"S4",
                        250_000: b"S5", 500_000: b"S6", 800_000: b"S7", 1_000_000: b"S8"}
 
 
 def format_slcan(frame: Frame) -> bytes:
-    """Frame -> one slcan line: 't' + 3 hex ID + DLC + hex data + CR.
+    """Frame -> 't' + 3 hex ID + DLC + hex data + CR.
 
     >>> format_slcan(encode_enable(True))
     b't47180702000000000000\\r'
     """
     _check_frame(frame)
-    data = bytes(frame.data)
-    return f"t{frame.can_id:03X}{len(data)}{data.hex().upper()}\r".encode("ascii")
+    return f"t{frame.can_id:03X}{len(frame.data)}{bytes(frame.data).hex().upper()}\r".encode("ascii")
 
 
 def parse_slcan(line: bytes) -> Frame | None:
-    """One slcan line (without CR) -> Frame. None for lines that are not data frames (acks 'z'/'Z',
-    remote frames 'r'/'R', version replies, empty acks); DecodeError for a garbled data frame.
-    Extra characters after the data (the optional 4-digit timestamp) are ignored."""
+    """One slcan line (no CR) -> Frame; None for acks, remote frames and replies; PiperError if garbled.
+    Characters after the data (the optional timestamp) are ignored."""
     line = line.strip(b"\x07\n ")
     if line[:1] not in (b"t", b"T"):
         return None
-    id_len = 3 if line[:1] == b"t" else 8
+    n = 3 if line[:1] == b"t" else 8
     try:
-        can_id = int(line[1:1 + id_len], 16)
-        dlc = int(line[1 + id_len:2 + id_len], 16)
-        hexdata = line[2 + id_len:2 + id_len + 2 * dlc].decode("ascii")
+        can_id, dlc = int(line[1:1 + n], 16), int(line[1 + n:2 + n], 16)
+        hexdata = line[2 + n:2 + n + 2 * dlc].decode("ascii")
         if dlc > 8 or len(hexdata) != 2 * dlc:
             raise ValueError("length")
         return Frame(can_id, bytes.fromhex(hexdata))
     except (ValueError, UnicodeDecodeError) as e:
-        raise DecodeError(f"malformed slcan line {line!r}") from e
-
-
-def _busy_message(port: str) -> str:
-    return (f"serial port {port} is busy: another program holds it (the piper_sdk, slcand, a serial monitor, "
-            f"ModemManager). Find it with `fuser -v {port}`; if slcand owns it, use --can slcan0 instead")
+        raise PiperError(f"malformed slcan line {line!r}") from e
 
 
 class SlcanBus:
-    """An slcan serial adapter: pyserial if installed, else the tty directly; one handle for both
-    directions (the SDK opens the port twice on Linux, once for RX and once for TX; we do not)."""
+    """An slcan adapter on a tty, one handle for both directions, locked (flock) so that a second
+    program cannot share it: while `run` holds the port, stop the run itself (Ctrl-C, kill -INT)."""
 
-    def __init__(self, port: str = "/dev/ttyACM0", bitrate: int = PIPER_BITRATE, open_delay_s: float = 2.0,
-                 baudrate: int = 115200):
-        self.name = f"slcan {port}"
-        self.bad_lines = 0  # garbled lines skipped so far
-        if bitrate not in SLCAN_BITRATE_CODES:
-            raise PiperConnectionError(f"slcan has no code for {bitrate} bit/s; the PIPER needs {PIPER_BITRATE}")
-        if "://" not in port and not os.path.exists(port):
-            raise PiperConnectionError(
-                f"no serial port {port}: plug in the adapter and check `ls /dev/ttyACM* /dev/ttyUSB*` "
-                "(on Linux your user may need the dialout group)")
-        self._buf = b""
-        self._ser = None
-        self._fd = -1
-        try:
-            import serial  # pyserial, optional
-        except ImportError:
-            serial = None
-        if serial is not None:
-            try:  # exclusive=True takes an flock, so a second program cannot share the port by accident
-                self._ser = serial.Serial(port, baudrate, timeout=READ_POLL_S, exclusive=True)
-            except serial.SerialException as e:
-                busy = "lock" in str(e).lower() or "busy" in str(e).lower()
-                raise PiperConnectionError(_busy_message(port) if busy else f"cannot open {port}: {e}") from e
-        else:
-            self._fd = self._open_tty(port, baudrate)
-        time.sleep(open_delay_s)  # python-can waits 2 s here: some adapters reset when the port opens
-        # Flush any half-typed command, close the channel, set the bitrate, open the channel.
-        self._write(b"\r\r\r" + b"C\r" + SLCAN_BITRATE_CODES[bitrate] + b"\r" + b"O\r")
-
-    @staticmethod
-    def _open_tty(port: str, baudrate: int) -> int:
+    def __init__(self, port: str = "/dev/ttyACM0", bitrate: int = PIPER_BITRATE, open_delay_s: float = 2.0):
         import fcntl
         import termios
         import tty
-        try:  # O_NONBLOCK so open() cannot hang on modem lines; writes are made blocking again below
-            fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        self.name, self.bad_lines, self._buf, self._buf_t = f"slcan {port}", 0, b"", 0.0
+        if bitrate not in SLCAN_BITRATE_CODES:
+            raise PiperError(f"slcan has no code for {bitrate} bit/s; the PIPER needs {PIPER_BITRATE}")
+        busy = (f"serial port {port} is busy: another program holds it (a running `piper.py run`, the piper_sdk, "
+                f"slcand, ModemManager); find it with `fuser -v {port}`")
+        try:  # O_NONBLOCK so open() cannot hang on modem lines; blocking again below
+            self._fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as e:
-            if e.errno == errno.EBUSY:
-                raise PiperConnectionError(_busy_message(port)) from e
-            raise PiperConnectionError(f"cannot open {port}: {e}") from e
+            raise PiperError(busy if e.errno == errno.EBUSY else f"no serial port {port} ({e.strerror}): check "
+                             "`ls /dev/ttyACM* /dev/ttyUSB*` and the dialout group") from e
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the same lock pyserial's exclusive=True takes
-        except OSError as e:
-            os.close(fd)
-            raise PiperConnectionError(_busy_message(port)) from e
-        try:
-            tty.setraw(fd)
-            attrs = termios.tcgetattr(fd)
-            speed = getattr(termios, f"B{baudrate}", termios.B115200)  # USB CDC adapters ignore it
-            attrs[4] = attrs[5] = speed
-            termios.tcsetattr(fd, termios.TCSANOW, attrs)
-        except termios.error as e:
-            os.close(fd)
-            raise PiperConnectionError(f"{port} is not a serial port ({e})") from e
-        os.set_blocking(fd, True)
-        return fd
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the lock pyserial's exclusive=True takes
+            tty.setraw(self._fd)
+        except (OSError, termios.error) as e:
+            os.close(self._fd)
+            raise PiperError(busy if isinstance(e, BlockingIOError) else f"{port} is not a serial port ({e})") from e
+        os.set_blocking(self._fd, True)
+        time.sleep(open_delay_s)  # python-can waits 2 s: some adapters reset when the port opens (--slcan-delay)
+        self._write(b"\r\r\rC\r" + SLCAN_BITRATE_CODES[bitrate] + b"\rO\r")  # flush, close, bitrate, open
 
     def _write(self, data: bytes) -> None:
-        if self._ser is not None:
-            self._ser.write(data)
-            return
         view = memoryview(data)
         while view:
             view = view[os.write(self._fd, view):]
 
-    def _read(self, timeout_s: float) -> bytes:
-        if self._ser is not None:  # returns what is waiting, or blocks up to READ_POLL_S for one byte
-            return self._ser.read(max(1, self._ser.in_waiting))
-        ready, _, _ = select.select([self._fd], [], [], timeout_s)
-        return os.read(self._fd, 4096) if ready else b""
-
     def send(self, frame: Frame) -> None:
         self._write(format_slcan(frame))
 
-    def recv(self, timeout_s: float) -> Frame | None:
+    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
         deadline = time.monotonic() + timeout_s
         while True:
-            while b"\r" in self._buf or b"\x07" in self._buf:  # BEL (0x07) is the adapter's "error" reply
+            while b"\r" in self._buf or b"\x07" in self._buf:  # BEL is the adapter's "error" reply
                 cut = min(i for i in (self._buf.find(b"\r"), self._buf.find(b"\x07")) if i >= 0)
                 line, self._buf = self._buf[:cut], self._buf[cut + 1:]
                 try:
                     frame = parse_slcan(line)
-                except DecodeError:
+                except PiperError:
                     self.bad_lines += 1
                     continue
                 if frame is not None:
-                    return frame
+                    return frame, self._buf_t  # the time the read that completed this line returned
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if remaining <= 0 or not select.select([self._fd], [], [], remaining)[0]:
                 return None
-            self._buf += self._read(remaining)
+            self._buf, self._buf_t = self._buf + os.read(self._fd, 4096), time.monotonic()
             if len(self._buf) > 4096:  # a line never ends: garbage, not slcan
                 self._buf, self.bad_lines = b"", self.bad_lines + 1
 
     def close(self) -> None:
         with contextlib.suppress(OSError):
             self._write(b"C\r")
-        if self._ser is not None:
-            self._ser.close()
-        elif self._fd >= 0:
             os.close(self._fd)
-            self._fd = -1
 
 
-# --- python-can (optional: only if you already have it, e.g. for a PEAK or Kvaser adapter)
-
-
+# --- python-can (optional, e.g. for a PEAK or Kvaser adapter)
 class PythonCanBus:
     """Any python-can interface, e.g. PythonCanBus("pcan", "PCAN_USBBUS1")."""
 
@@ -885,95 +575,85 @@ class PythonCanBus:
         try:
             import can
         except ImportError as e:
-            raise PiperConnectionError("python-can is not installed (`pip install python-can`); --can and --slcan "
-                                       "need nothing extra") from e
+            raise PiperError("python-can is not installed (`pip install python-can`); --can and --slcan need "
+                             "nothing extra") from e
         self._can = can
         try:
             self._bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate)
         except Exception as e:  # python-can raises many types here (CanError, OSError, ImportError...)
-            raise PiperConnectionError(f"python-can could not open {interface}:{channel}: {e}") from e
+            raise PiperError(f"python-can could not open {interface}:{channel}: {e}") from e
 
     def send(self, frame: Frame) -> None:
         _check_frame(frame)
         self._bus.send(self._can.Message(arbitration_id=frame.can_id, data=bytes(frame.data), is_extended_id=False))
 
-    def recv(self, timeout_s: float) -> Frame | None:
+    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
         msg = self._bus.recv(timeout_s)
         if msg is None or msg.is_error_frame or msg.is_remote_frame:
             return None
-        return Frame(msg.arbitration_id, bytes(msg.data))
+        return Frame(msg.arbitration_id, bytes(msg.data)), _wall_to_monotonic(getattr(msg, "timestamp", 0.0))
 
     def close(self) -> None:
         self._bus.shutdown()
 
 
 # --- In memory (tests, the simulated arm)
-
-
 class MemoryBus:
-    """An in-memory CAN bus. A frame one port sends reaches every other port; like on a real bus,
-    a sender does not hear itself. `log` keeps the last frames as (monotonic time, sender, frame)."""
+    """An in-memory CAN bus: a frame one port sends reaches every other port (a sender does not hear
+    itself). `log` keeps the last frames as (monotonic time, sender name, frame)."""
 
     def __init__(self, log_size: int = 20_000):
         self._ports: list[MemoryPort] = []
         self._lock = threading.Lock()
         self.log: deque[tuple[float, str, Frame]] = deque(maxlen=log_size)
 
-    def open(self, name: str = "port", queue_size: int = 10_000) -> MemoryPort:
-        port = MemoryPort(self, name, queue_size)
+    def open(self, name: str = "port") -> MemoryPort:
+        port = MemoryPort(self, name)
         with self._lock:
             self._ports.append(port)
         return port
 
     def _deliver(self, sender: MemoryPort, frame: Frame) -> None:
         with self._lock:
-            self.log.append((time.monotonic(), sender.name, frame))
+            t = time.monotonic()
+            self.log.append((t, sender.name, frame))
             for port in self._ports:
-                if port is not sender:
-                    try:
-                        port._queue.put_nowait(frame)
-                    except queue.Full:  # a port nobody reads drops frames, like a full socket buffer
-                        port.dropped += 1
-
-    def _remove(self, port: MemoryPort) -> None:
-        with self._lock:
-            if port in self._ports:
-                self._ports.remove(port)
+                if port is not sender and port.queue.qsize() < 10_000:  # a port nobody reads drops frames
+                    port.queue.put_nowait((frame, t))
 
 
 class MemoryPort:
     """One node's connection to a MemoryBus (a Transport)."""
 
-    def __init__(self, bus: MemoryBus, name: str, queue_size: int):
-        self.name, self._bus = f"memory:{name}", bus
-        self._queue: queue.Queue[Frame] = queue.Queue(maxsize=queue_size)
-        self.dropped = 0
+    def __init__(self, bus: MemoryBus, name: str):
+        self.name, self._bus, self.queue = f"memory:{name}", bus, queue.Queue()
 
     def send(self, frame: Frame) -> None:
         _check_frame(frame)
         self._bus._deliver(self, Frame(frame.can_id, bytes(frame.data)))
 
-    def recv(self, timeout_s: float) -> Frame | None:
-        try:
-            return self._queue.get(timeout=timeout_s) if timeout_s > 0 else self._queue.get_nowait()
-        except queue.Empty:
-            return None
+    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
+        with contextlib.suppress(queue.Empty):
+            return self.queue.get(timeout=timeout_s) if timeout_s > 0 else self.queue.get_nowait()
+        return None
 
     def close(self) -> None:
-        self._bus._remove(self)
+        with self._bus._lock:
+            if self in self._bus._ports:
+                self._bus._ports.remove(self)
 
 
 # =================================================================================================
-# 4. Kinematics and a simulated PIPER
+# 4. Geometry: fingertip point, world frame <-> base frame
 # =================================================================================================
-# Forward kinematics from the SDK's modified (Craig) DH table (kinematics/piper_fk.py), for
-# firmware >= S-V1.6-3 (older firmware offsets J2/J3 by 2 degrees more: -174.22 / -100.78).
-# Link i: T = RotX(alpha) @ TransX(a) @ RotZ(theta + offset) @ TransZ(d).
-DH_A_M = (0.0, 0.0, 0.28503, -0.02198, 0.0, 0.0)
-DH_D_M = (0.123, 0.0, 0.0, 0.25075, 0.0, 0.091)
-DH_ALPHA_RAD = (0.0, -math.pi / 2, 0.0, math.pi / 2, -math.pi / 2, math.pi / 2)
-DH_THETA_OFFSET_RAD = (0.0, math.radians(-172.22), math.radians(-102.78), 0.0, 0.0, 0.0)
-
+#            base frame (the arm's, z up)              world frame (the simulator's, z up, table at z = 0)
+#     camera  ->  +y_w                                     tip_b = Rz(yaw) @ tip_w + (x0, y0, table_z)
+#     (front) +-----------------+                          R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)
+#             |  world origin o-|---- x0 ---- [PIPER]      default yaw = 90 deg: world -y (towards the
+#             +-----------------+     +x_b <-----|         camera) is base +x, world +x is base +y;
+#                                                          default origin (x0, y0) = (0.35, 0) m.
+# The fingertip point is the flange + TOOL_M along the flange z axis, as the simulator's ee_pose is the
+# point between the fingertips; every box, speed and step in this file is about that point.
 
 def wrap_angle(a):
     """Angle(s) in rad -> [-pi, pi)."""
@@ -981,108 +661,83 @@ def wrap_angle(a):
 
 
 def euler_to_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
-    """(3, 3) rotation R = Rz(rz) @ Ry(ry) @ Rx(rx), the PIPER's pose convention ('sxyz')."""
+    """(3, 3) R = Rz(rz) @ Ry(ry) @ Rx(rx), the PIPER's and the simulator's convention."""
     cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
     return np.array([[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-                     [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
-                     [-sy, cy * sx, cy * cx]])
+                     [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], [-sy, cy * sx, cy * cx]])
 
 
-def matrix_to_euler(r: np.ndarray) -> tuple[float, float, float]:
-    """(3, 3) rotation -> (rx, ry, rz) rad with R = Rz Ry Rx, ry in [-pi/2, pi/2]."""
+def matrix_to_euler(r: np.ndarray) -> np.ndarray:
+    """(3, 3) -> (3,) rx, ry, rz with ry in [-pi/2, pi/2] (at ry = +-90 deg only rx -+ rz is defined; put in rx)."""
     ry = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
-    if math.hypot(r[0, 0], r[1, 0]) < 1e-9:  # gimbal lock: only rx - rz (or rx + rz) is defined; put it in rx
-        return math.atan2(-r[1, 2], r[1, 1]), ry, 0.0
-    return math.atan2(r[2, 1], r[2, 2]), ry, math.atan2(r[1, 0], r[0, 0])
+    if math.hypot(r[0, 0], r[1, 0]) < 1e-9:
+        return np.array([math.atan2(-r[1, 2], r[1, 1]), ry, 0.0])
+    return np.array([math.atan2(r[2, 1], r[2, 2]), ry, math.atan2(r[1, 0], r[0, 0])])
 
 
-def pose_to_matrix(pose: Sequence[float]) -> np.ndarray:
-    """(6,) pose (m, rad) -> (4, 4) homogeneous transform."""
-    t = np.eye(4)
-    t[:3, :3] = euler_to_matrix(*pose[3:6])
-    t[:3, 3] = pose[:3]
-    return t
+def flange_to_tip(pose, tool_m: float) -> np.ndarray:
+    """(6,) flange pose -> (6,) fingertip pose (same angles): xyz + tool_m along the flange z axis."""
+    p = np.asarray(pose, dtype=float).copy()
+    p[:3] += euler_to_matrix(*p[3:])[:, 2] * tool_m
+    return p
 
 
-def fk_matrix(q: Sequence[float]) -> np.ndarray:
-    """(6,) joint angles (rad) -> (4, 4) transform of the J6 flange in the base frame."""
-    t = np.eye(4)
-    for alpha, a, offset, d, qi in zip(DH_ALPHA_RAD, DH_A_M, DH_THETA_OFFSET_RAD, DH_D_M, q):
-        ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(qi + offset), math.sin(qi + offset)
-        t = t @ np.array([[ct, -st, 0.0, a],
-                          [st * ca, ct * ca, -sa, -sa * d],
-                          [st * sa, ct * sa, ca, ca * d],
-                          [0.0, 0.0, 0.0, 1.0]])
-    return t
+def tip_to_flange(pose, tool_m: float) -> np.ndarray:
+    return flange_to_tip(pose, -tool_m)
 
 
-def forward_kinematics(q: Sequence[float]) -> np.ndarray:
-    """(6,) joint angles (rad) -> (6,) flange pose (x y z m, rx ry rz rad), as the arm reports on 0x2A2-0x2A4."""
-    t = fk_matrix(q)
-    return np.array([*t[:3, 3], *matrix_to_euler(t[:3, :3])])
+def world_to_base(pose_w, yaw: float, origin) -> np.ndarray:
+    """(6,) fingertip pose in the world frame (xyz m, rpy of the simulator's hand) -> base frame (flange angles)."""
+    rz = euler_to_matrix(0.0, 0.0, yaw)
+    xyz = rz @ np.asarray(pose_w[:3], dtype=float) + origin
+    return np.r_[xyz, matrix_to_euler(rz @ euler_to_matrix(*pose_w[3:6]) @ HAND_TO_FLANGE)]
 
 
-def _rotation_vector(r: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> (3,) axis * angle (rad)."""
-    angle = math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0)))
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if angle < 1e-6:
-        return w / 2.0
-    if math.pi - angle < 1e-4:  # near 180 deg the skew part vanishes: take the axis from the symmetric part
-        vals, vecs = np.linalg.eigh((r + r.T) / 2.0)
-        return vecs[:, np.argmax(vals)] * angle
-    return w * angle / (2.0 * math.sin(angle))
+def base_to_world(pose_b, yaw: float, origin) -> np.ndarray:
+    """Inverse of world_to_base."""
+    rz = euler_to_matrix(0.0, 0.0, yaw)
+    xyz = rz.T @ (np.asarray(pose_b[:3], dtype=float) - origin)
+    return np.r_[xyz, matrix_to_euler(rz.T @ euler_to_matrix(*pose_b[3:6]) @ HAND_TO_FLANGE.T)]
 
 
-def _pose_error(t_goal: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(6,) error from t to t_goal: position (m) and rotation vector (rad), both in the base frame."""
-    return np.concatenate([t_goal[:3, 3] - t[:3, 3], _rotation_vector(t_goal[:3, :3] @ t[:3, :3].T)])
+def wrist_radius(tip_pose_b, tool_m: float) -> float:
+    """Distance (m) of the wrist centre from the base z axis, where the arm's IK flips J1 by +-90 deg."""
+    wrist = flange_to_tip(tip_pose_b, -tool_m - WRIST_TO_FLANGE_M)
+    return float(math.hypot(wrist[0], wrist[1]))
 
 
-def _ik_step(q: np.ndarray, t_goal: np.ndarray, max_dq: float, damping: float = 0.05) -> tuple[np.ndarray, float]:
-    """One damped-least-squares step toward t_goal, at most max_dq rad per joint. Returns (q, |error|)."""
-    t = fk_matrix(q)
-    err = _pose_error(t_goal, t)
-    jac = np.empty((6, 6))  # (6 error components, 6 joints), by finite differences
-    for j in range(6):
-        qj = q.copy()
-        qj[j] += 1e-6
-        jac[:, j] = _pose_error(fk_matrix(qj), t) / 1e-6
-    dq = jac.T @ np.linalg.solve(jac @ jac.T + damping ** 2 * np.eye(6), err)
-    dq *= min(1.0, max_dq / max(np.abs(dq).max(), 1e-12))  # scale, not clip, so the direction is kept
-    return q + dq, float(np.linalg.norm(err))
-
-
-SIM_READY_JOINTS = (0.0, 1.0, -0.6, 0.0, 0.5, 0.0)  # rad; flange at about (0.188, 0, 0.259) m, tool tilted down
+# =================================================================================================
+# 5. A simulated PIPER: echoes commanded flange poses, with lag, and tells the truth a real arm would
+# =================================================================================================
+SIM_JOINTS = (0.0, 1.2, -1.0, 0.0, 0.6, 0.0)  # rad, J2..J6 as reported (J1 follows the wrist's azimuth)
 
 
 class SimPiper:
-    """A simulated PIPER on a MemoryBus port. It answers 0x471 (drivers enable after enable_delay_s),
-    0x151, 0x150 and 0x159, moves toward 0x152-0x157 targets (joint targets directly, pose targets by
-    damped-least-squares IK) at speed_pct of 3 rad/s per joint, and reports 0x2A1-0x2A8, 0x251-0x256
-    every tick and 0x261-0x266 every 4th tick. Fault injection: set arm_status, teach_input or mute.
-    MOVE P and MOVE L move the same way here (the real arm plans P in joint space, L in a line)."""
+    """A simulated PIPER on a MemoryBus port, no kinematics. It answers 0x471 (drivers enable after
+    enable_delay_s), 0x151 (unless ignore_mode), 0x150 01 (e-stop) and 0x159, and moves its flange
+    toward 0x152-0x154 targets with a first-order lag (lag_s) at up to speed_pct % of 1 m/s, settling
+    sag_m below the target (a steady tracking error). Truth for tests: J1 = azimuth of the wrist, so it
+    jumps when the wrist passes the base axis as the real IK's does; lowest_tip_z is the lowest its
+    fingertip (tool_m) has been. Faults: arm_status, teach_input, mute, q (J2..J6 reported)."""
 
-    def __init__(self, port: MemoryPort, rate_hz: float = 100.0, joints: Sequence[float] = SIM_READY_JOINTS,
-                 enable_delay_s: float = 0.05):
-        self.port, self.dt, self.enable_delay_s = port, 1.0 / rate_hz, enable_delay_s
-        self.q = np.array(joints, dtype=float)  # (6,) joint angles, rad
-        self.qdot = np.zeros(6)  # (6,) rad/s
-        self.enabled = [False] * 6
+    def __init__(self, port: MemoryPort, pose=None, rate_hz: float = 200.0, enable_delay_s: float = 0.02,
+                 lag_s: float = 0.03, sag_m: float = 0.0, tool_m: float = TOOL_M):
+        self.port, self.dt, self.enable_delay_s, self.lag_s, self.sag_m, self.tool_m = \
+            port, 1.0 / rate_hz, enable_delay_s, lag_s, sag_m, tool_m
+        ready = world_to_base([*SIM_HOME_W, 0, 0, 0], math.pi / 2, np.array([0.35, 0.0, 0.0]))
+        self.pose = tip_to_flange(ready, tool_m) if pose is None else np.array(pose, dtype=float)  # (6,) flange
+        self.target: np.ndarray | None = None  # (6,) commanded flange pose
+        wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
+        self.q = np.r_[math.atan2(wrist[1], wrist[0]), SIM_JOINTS[1:]]  # (6,) rad; J1 follows the wrist
+        self.enabled, self.enable_at = False, None
         self.ctrl_mode, self.move_mode, self.speed_pct = CTRL_STANDBY, MOVE_P, 0
-        self.arm_status = ARM_NORMAL  # set e.g. 0x07 to simulate a collision
-        self.teach_input = False  # True: behave as a teach-input (master) arm: report ctrl_mode 6, obey nothing
-        self.mute = False  # True: stop sending feedback (a cable pulled)
+        self.arm_status, self.teach_input, self.mute, self.ignore_mode = ARM_NORMAL, False, False, False
         self.gripper_m, self.gripper_target_m, self.gripper_enabled = 0.0, 0.0, False
-        self.joint_target: np.ndarray | None = None
-        self.pose_target: np.ndarray | None = None  # (4, 4)
-        self.received: deque[Frame] = deque(maxlen=10_000)  # every command frame, for tests
-        self._parts: dict[int, tuple[float, float]] = {}
-        self._enable_at: float | None = None
+        self.received: deque[Frame] = deque(maxlen=10_000)  # every frame heard, for tests
+        self.lowest_tip_z, self.max_j1_step = math.inf, 0.0
+        self._parts: dict[int, tuple[int, int]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sim-piper", daemon=True)
-        self._tick = 0
-        self.moving = False  # feedback motion_status: 1 while not at target
 
     def start(self) -> SimPiper:
         self._thread.start()
@@ -1090,251 +745,169 @@ class SimPiper:
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+        self._thread.join(timeout=2.0)
         self.port.close()
 
     def _loop(self) -> None:
-        next_t = time.monotonic()
+        next_t, tick = time.monotonic(), 0
         while not self._stop.is_set():
-            while (frame := self.port.recv(0)) is not None:
-                self._handle(frame)
-            self._step(self.dt)
+            while (got := self.port.recv(0)) is not None:
+                self._handle(got[0])
+            self._step()
             if not self.mute:
-                for frame in self._feedback():
+                for frame in self._feedback(tick % 5 == 0):  # driver info at 40 Hz, the rest at 200 Hz
                     self.port.send(frame)
-            self._tick += 1
-            next_t += self.dt
+            tick, next_t = tick + 1, next_t + self.dt
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
     def _handle(self, frame: Frame) -> None:
         self.received.append(frame)
-        try:
-            msg = decode(frame)
-        except DecodeError:
-            return
+        cid, d = frame.can_id, bytes(frame.data)
         if self.teach_input:  # a teach-input arm ignores every command
             return
-        if isinstance(msg, EnableCommand):
-            if msg.enable:
-                if self._enable_at is None and not all(self.enabled):
-                    self._enable_at = time.monotonic() + self.enable_delay_s
-            else:
-                self.enabled, self._enable_at = [False] * 6, None
-                self.joint_target = self.pose_target = None
-        elif isinstance(msg, ModeCommand) and msg.ctrl_mode == CTRL_CAN:
-            if msg.move_mode != self.move_mode:
-                self.joint_target = self.pose_target = None
-            self.ctrl_mode, self.move_mode, self.speed_pct = CTRL_CAN, msg.move_mode, msg.speed_pct
-        elif isinstance(msg, MotionCtrl1):
-            if msg.emergency_stop == 0x01:
-                self.arm_status, self.joint_target, self.pose_target = 0x01, None, None
-            elif msg.emergency_stop == 0x02:  # reset: power off, errors cleared, back to standby
-                self.enabled, self.arm_status, self.ctrl_mode = [False] * 6, ARM_NORMAL, CTRL_STANDBY
-                self.joint_target = self.pose_target = None
-        elif isinstance(msg, (EndPosePart, JointPart)) and not msg.feedback:
-            # Apply a target only once all three frames of the group have arrived, the last one last.
-            self._parts[frame.can_id] = msg.values
-            ids = ID_END_POSE if isinstance(msg, EndPosePart) else ID_JOINTS
-            if frame.can_id == ids[2]:
-                if all(i in self._parts for i in ids):
-                    values = np.array([v for i in ids for v in self._parts[i]])
-                    if isinstance(msg, EndPosePart):
-                        self.pose_target = pose_to_matrix(values)
-                    else:
-                        self.joint_target = values
-                for i in ids:
-                    self._parts.pop(i, None)
-        elif isinstance(msg, GripperCommand):
-            self.gripper_enabled = msg.enable
-            if msg.enable:
-                self.gripper_target_m = min(max(msg.width_m, 0.0), GRIPPER_OPEN_M)
+        if cid == ID_ENABLE and d[1] == 0x02 and not self.enabled and self.enable_at is None:
+            self.enable_at = time.monotonic() + self.enable_delay_s
+        elif cid == ID_ENABLE and d[1] == 0x01:
+            self.enabled, self.enable_at, self.target = False, None, None
+        elif cid == ID_MODE and d[0] == CTRL_CAN and self.enabled and not self.ignore_mode:
+            self.ctrl_mode, self.move_mode, self.speed_pct = CTRL_CAN, d[1], d[2]
+        elif cid == ID_MOTION_CTRL_1 and d[0] == 0x01:
+            self.arm_status, self.target = ARM_ESTOP, None
+        elif cid in ID_END_POSE:  # a target counts once all three frames arrived, the last one last
+            self._parts[cid] = struct.unpack(">ii", d)
+            if cid == ID_END_POSE[2] and len(self._parts) == 3:
+                raw = [v for i in ID_END_POSE for v in self._parts[i]]
+                self.target = np.array(raw, dtype=float) / POSE_SCALES
+            if cid == ID_END_POSE[2]:
+                self._parts.clear()
+        elif cid == ID_GRIPPER:
+            width, _, code, _ = struct.unpack(">iHBB", d)
+            self.gripper_enabled = bool(code & 1)
+            self.gripper_target_m = min(max(width / M_TO_WIRE, 0.0), GRIPPER_OPEN_M)
 
-    def _step(self, dt: float) -> None:
-        if self._enable_at is not None and time.monotonic() >= self._enable_at:
-            self.enabled, self._enable_at = [True] * 6, None
-        can_move = (all(self.enabled) and self.ctrl_mode == CTRL_CAN and self.arm_status == ARM_NORMAL
-                    and not self.teach_input)
-        max_dq = MAX_JOINT_SPEED_RAD_S * max(self.speed_pct, 1) / 100.0 * dt  # rad per tick
-        q_prev = self.q.copy()
-        self.moving = False
-        if can_move and self.move_mode == MOVE_J and self.joint_target is not None:
-            self.q = self.q + np.clip(self.joint_target - self.q, -max_dq, max_dq)
-            self.moving = bool(np.abs(self.joint_target - self.q).max() > 1e-5)
-        elif can_move and self.move_mode in (MOVE_P, MOVE_L) and self.pose_target is not None:
-            self.q, err = _ik_step(self.q, self.pose_target, max_dq)
-            self.moving = err > 1e-5
-        lows, highs = np.array(JOINT_LIMITS_RAD).T
-        self.q = np.clip(self.q, lows, highs)
-        self.qdot = (self.q - q_prev) / dt
-        if self.gripper_enabled:
-            step = 0.1 * dt  # the simulated gripper moves at 0.1 m/s
-            self.gripper_m += float(np.clip(self.gripper_target_m - self.gripper_m, -step, step))
+    def _step(self) -> None:
+        if self.enable_at is not None and time.monotonic() >= self.enable_at:
+            self.enabled, self.enable_at = True, None
+        if (self.enabled and self.ctrl_mode == CTRL_CAN and self.arm_status == ARM_NORMAL and self.target is not None
+                and self.move_mode in (MOVE_P, MOVE_L)):
+            goal = self.target - np.array([0, 0, self.sag_m, 0, 0, 0])
+            err = np.r_[goal[:3] - self.pose[:3], wrap_angle(goal[3:] - self.pose[3:])]
+            step = err * (1.0 - math.exp(-self.dt / self.lag_s))  # first-order tracking
+            cap = max(self.speed_pct, 1) / 100.0 * self.dt  # m (and rad) per tick at 1 m/s
+            step *= min(1.0, cap / max(float(np.abs(step).max()), 1e-12))
+            self.pose = np.r_[self.pose[:3] + step[:3], wrap_angle(self.pose[3:] + step[3:])]
+        if self.gripper_enabled:  # 0.1 m/s
+            self.gripper_m += float(np.clip(self.gripper_target_m - self.gripper_m, -0.1 * self.dt, 0.1 * self.dt))
+        tip = flange_to_tip(self.pose, self.tool_m)
+        self.lowest_tip_z = min(self.lowest_tip_z, float(tip[2]))
+        wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
+        j1 = math.atan2(wrist[1], wrist[0])  # the azimuth flips by pi when the wrist crosses the base axis
+        self.max_j1_step = max(self.max_j1_step, abs(float(wrap_angle(j1 - self.q[0]))))
+        self.q[0] = j1
 
-    def _feedback(self) -> list[Frame]:
+    def _feedback(self, drivers: bool) -> list[Frame]:
         ctrl = CTRL_LINKAGE_TEACH_INPUT if self.teach_input else self.ctrl_mode
-        status = ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(self.moving), 0, 0)
-        frames = [encode_arm_status(status), *encode_end_pose_feedback(forward_kinematics(self.q)),
-                  *encode_joint_feedback(self.q),
+        moving = self.target is not None and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4
+        frames = [encode_arm_status(ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)),
+                  *encode_end_pose_feedback(self.pose), *encode_joint_feedback(self.q),
                   encode_gripper_feedback(self.gripper_m, 0.0, ENABLED_BIT if self.gripper_enabled else 0)]
-        frames += [encode_motor_high_speed(m + 1, self.qdot[m], 0.0, round(self.q[m] * 1000)) for m in range(6)]
-        if self._tick % 4 == 0:
-            frames += [encode_motor_low_speed(m + 1, 24.0, 30.0, 28.0, ENABLED_BIT if self.enabled[m] else 0, 0.0)
-                       for m in range(6)]
+        if drivers:
+            bits = ENABLED_BIT if self.enabled else 0
+            frames += [encode_motor_low_speed(m, 24.0, 30.0, 28.0, bits, 0.0) for m in range(1, 7)]
         return frames
 
 
 # =================================================================================================
-# 5. PiperArm and safety
+# 6. Safety limits and PiperArm
 # =================================================================================================
-
-
 @dataclass
 class SafetyLimits:
-    """Limits every command passes through. On by default; the defaults are conservative, so measure
-    your table and set the workspace box to it."""
-
-    joint_limits_rad: tuple[tuple[float, float], ...] = JOINT_LIMITS_RAD
-    """(low, high) per joint J1..J6, rad; default the SDK's table"""
-    workspace_min_m: tuple[float, float, float] = (0.0, -0.40, 0.10)
-    """lower corner (x, y, z) of the box the flange must stay in, base frame, m (the SDK documents none)"""
-    workspace_max_m: tuple[float, float, float] = (0.55, 0.40, 0.60)
-    """upper corner (x, y, z) of that box, m"""
-    max_step_m: float = 0.02
-    """largest distance (m) between a pose target's xyz and the measured xyz"""
-    max_step_rad: float = 0.10
-    """largest change (rad) from the measured value, per Euler angle of a pose target and per joint of a joint target"""
-    max_rate_hz: float = 50.0
-    """motion and gripper commands closer together than 1 / max_rate_hz wait"""
-    gripper_max_m: float = GRIPPER_OPEN_M
-    """widest gripper opening commanded, m"""
-    gripper_effort_nm: float = 1.0
-    """effort limit (N*m, 0..5) sent with each gripper command"""
-    feedback_timeout_s: float = 0.25
-    """status / pose / joint feedback older than this is stale (the SDK's own liveness check is ~0.25 s)"""
-    policy_timeout_s: float = 1.0
-    """once moving, no new command for this long trips the watchdog, which holds the arm"""
-    on_violation: str = "clip"
-    """'clip': bring a target inside the limits (and log it); 'raise': refuse it with SafetyError"""
+    """Limits every command passes through; all about the fingertip point in the base frame."""
+    box_min_m: tuple = SIM_BOX_B[0::2]  # (x, y, z) lower corner of the fingertip box; measure your table (--workspace)
+    box_max_m: tuple = SIM_BOX_B[1::2]  # (x, y, z) upper corner
+    tool_m: float = TOOL_M  # flange -> fingertip point, m
+    keepout_m: float = 0.12  # wrist centre at least this far from the base z axis (J1 flips near it), m
+    max_lead_m: float = 0.03  # a target at most this far from the measured fingertip, m
+    max_lead_rad: float = 0.2  # and each angle at most this far from the measured one, rad
+    joint_limits_rad: tuple = JOINT_LIMITS_RAD  # (low, high) J1..J6, checked on feedback before every command
+    joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this between two frames
+    max_rate_hz: float = 50.0  # motion commands never closer together than 1 / max_rate_hz
+    gripper_effort_nm: float = 1.0  # effort limit (0..5 N*m) sent with each gripper command
+    feedback_timeout_s: float = 0.25  # feedback older than this is stale (the SDK's liveness check is ~0.25 s)
+    policy_timeout_s: float = 1.0  # once moving, no new command for this long: the watchdog holds
 
     def __post_init__(self):
-        self.joint_limits_rad = tuple((float(lo), float(hi)) for lo, hi in self.joint_limits_rad)
-        if len(self.joint_limits_rad) != 6 or any(lo >= hi for lo, hi in self.joint_limits_rad):
-            raise ValueError("joint_limits_rad needs six (low, high) pairs with low < high")
-        if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m)):
-            raise ValueError(f"workspace box is empty: min {self.workspace_min_m} must be below "
-                             f"max {self.workspace_max_m} on every axis")
-        for name in ("max_step_m", "max_step_rad", "max_rate_hz", "feedback_timeout_s", "policy_timeout_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not 0 < self.gripper_max_m <= WIRE_MAX_GRIPPER / M_TO_WIRE:
-            raise ValueError(f"gripper_max_m must be in (0, 0.15], got {self.gripper_max_m}")
-        if not 0 <= self.gripper_effort_nm <= WIRE_MAX_EFFORT / NM_TO_WIRE:
-            raise ValueError(f"gripper_effort_nm must be in [0, 5], got {self.gripper_effort_nm}")
-        if self.on_violation not in ("clip", "raise"):
-            raise ValueError(f"on_violation must be 'clip' or 'raise', got {self.on_violation!r}")
+        self.box_min_m, self.box_max_m = tuple(map(float, self.box_min_m)), tuple(map(float, self.box_max_m))
+        if len(self.box_min_m) != 3 or any(lo >= hi for lo, hi in zip(self.box_min_m, self.box_max_m)):
+            raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max {self.box_max_m} "
+                             "on every axis (--workspace XMIN XMAX YMIN YMAX ZMIN ZMAX)")
+        for name in ("tool_m", "keepout_m", "max_lead_m", "max_lead_rad", "joint_jump_rad", "max_rate_hz",
+                     "feedback_timeout_s", "policy_timeout_s"):
+            if not (getattr(self, name) >= 0 if name in ("tool_m", "keepout_m") else getattr(self, name) > 0):
+                raise PiperError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.gripper_effort_nm <= 5:
+            raise PiperError(f"gripper effort must be in [0, 5] N*m, got {self.gripper_effort_nm}")
 
 
-def _finite(values, n: int, what: str) -> np.ndarray:
-    v = np.asarray(values, dtype=float).reshape(-1)
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise SafetyError(f"{what} must be {n} finite numbers, got {values!r}")
-    return v
-
-
-def limit_pose_target(target, measured, limits: SafetyLimits) -> tuple[np.ndarray, list[str]]:
-    """(6,) pose target (m, rad) -> (clipped target, notes on what was clipped). The xyz goes into the
-    workspace box, then at most max_step_m (Euclidean) from the measured xyz; each Euler angle moves at
-    most max_step_rad from the measured one (on the wrapped difference, so 179 -> -179 deg is 2 deg)."""
-    t, m = _finite(target, 6, "pose target"), _finite(measured, 6, "measured pose")
-    notes = []
-    xyz = np.clip(t[:3], limits.workspace_min_m, limits.workspace_max_m)
-    if not np.array_equal(xyz, t[:3]):
-        notes.append(f"xyz {np.round(t[:3], 4).tolist()} m is outside the workspace box, clipped to "
-                     f"{np.round(xyz, 4).tolist()}")
-    step = xyz - m[:3]
-    dist = float(np.linalg.norm(step))
-    if dist > limits.max_step_m:
-        xyz = m[:3] + step * (limits.max_step_m / dist)
-        notes.append(f"position step {dist:.4f} m exceeds max_step_m {limits.max_step_m}, shortened")
+def limit_target(target, measured, previous, limits: SafetyLimits) -> tuple[np.ndarray, list[str]]:
+    """(6,) fingertip pose target (base frame) -> (target to send, notes on what changed). In order: at
+    most max_lead from the measured fingertip pose, inside the box; a target whose wrist centre enters
+    the keep-out cylinder is replaced by the previous target (SafetyError if there is none)."""
+    t, m = np.asarray(target, dtype=float), np.asarray(measured, dtype=float)
+    if t.shape != (6,) or not np.all(np.isfinite(t)):
+        raise SafetyError(f"pose target must be 6 finite numbers, got {target!r}")
+    notes, step = [], t[:3] - m[:3]
+    if np.linalg.norm(step) > limits.max_lead_m:
+        notes.append(f"{np.linalg.norm(step):.3f} m from the measured fingertip (max_lead {limits.max_lead_m})")
+        t[:3] = m[:3] + step * (limits.max_lead_m / np.linalg.norm(step))
     dang = wrap_angle(t[3:] - m[3:])
-    if np.abs(dang).max() > limits.max_step_rad:
-        notes.append(f"angle step {np.abs(dang).max():.3f} rad exceeds max_step_rad {limits.max_step_rad}, clipped")
-        dang = np.clip(dang, -limits.max_step_rad, limits.max_step_rad)
-    return np.concatenate([xyz, wrap_angle(m[3:] + dang)]), notes
-
-
-def limit_joint_target(target, measured, limits: SafetyLimits) -> tuple[np.ndarray, list[str]]:
-    """(6,) joint target (rad) -> (target inside the joint limits and within max_step_rad of measured, notes)."""
-    t, m = _finite(target, 6, "joint target"), _finite(measured, 6, "measured joints")
-    lows, highs = np.array(limits.joint_limits_rad).T
-    notes = []
-    q = np.clip(t, lows, highs)
-    for j in np.flatnonzero(q != t):
-        notes.append(f"J{j + 1} target {t[j]:.4f} rad is outside [{lows[j]}, {highs[j]}], clipped")
-    step = q - m
-    if np.abs(step).max() > limits.max_step_rad:
-        notes.append(f"joint step {np.abs(step).max():.3f} rad exceeds max_step_rad {limits.max_step_rad}, clipped")
-        q = m + np.clip(step, -limits.max_step_rad, limits.max_step_rad)
-    return q, notes
-
-
-def limit_gripper(width_m: float, limits: SafetyLimits) -> tuple[float, list[str]]:
-    """Gripper width (m) -> (width in [0, gripper_max_m], notes)."""
-    w = float(_finite([width_m], 1, "gripper width")[0])
-    clipped = min(max(w, 0.0), limits.gripper_max_m)
-    return clipped, ([f"gripper width {w:.4f} m outside [0, {limits.gripper_max_m}], clipped"] if clipped != w else [])
+    if np.abs(dang).max() > limits.max_lead_rad:
+        notes.append(f"angle {np.abs(dang).max():.2f} rad from the measured one (max_lead {limits.max_lead_rad})")
+        t[3:] = wrap_angle(m[3:] + np.clip(dang, -limits.max_lead_rad, limits.max_lead_rad))
+    xyz = np.clip(t[:3], limits.box_min_m, limits.box_max_m)
+    if not np.array_equal(xyz, t[:3]):
+        notes.append(f"fingertip {np.round(t[:3], 3).tolist()} m outside the box, clipped")
+        t[:3] = xyz
+    if wrist_radius(t, limits.tool_m) < limits.keepout_m:
+        if previous is None:
+            raise SafetyError(f"the target puts the wrist within the {limits.keepout_m} m keep-out around the base "
+                              "axis, where the arm's IK flips J1")
+        notes.append(f"wrist within the {limits.keepout_m} m keep-out of the base axis, previous target kept")
+        t = np.array(previous, dtype=float)
+    return t, notes
 
 
 @dataclass
 class PiperState:
-    """The latest decoded feedback. Times are time.monotonic() seconds; -inf means never received."""
-
-    status: ArmStatus | None = None
-    """last 0x2A1"""
+    """The latest decoded feedback; times are arrival times (time.monotonic()), -inf = never."""
+    status: ArmStatus | None = None  # last 0x2A1
     status_t: float = -math.inf
-    """when it arrived"""
-    ee_pose: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    """(6,) flange pose x y z (m), rx ry rz (rad), from 0x2A2-0x2A4"""
-    ee_pose_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))
-    """(3,) arrival time of each of the three pose frames"""
-    joints: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    """(6,) joint angles J1..J6 (rad), from 0x2A5-0x2A7"""
+    ee_pose: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (6,) flange x y z m, rx ry rz rad
+    ee_pose_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))  # (3,) one per frame
+    joints: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (6,) J1..J6 rad
     joints_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))
-    """(3,) arrival time of each of the three joint frames"""
     gripper: GripperFeedback | None = None
-    """last 0x2A8"""
     gripper_t: float = -math.inf
-    """when it arrived"""
-    high_speed: list = field(default_factory=lambda: [None] * 6)
-    """last MotorHighSpeed per motor 1..6"""
-    low_speed: list = field(default_factory=lambda: [None] * 6)
-    """last MotorLowSpeed per motor 1..6"""
+    low_speed: list = field(default_factory=lambda: [None] * 6)  # MotorLowSpeed per motor
     low_speed_t: np.ndarray = field(default_factory=lambda: np.full(6, -math.inf))
-    """(6,) arrival time of each motor's 0x261-0x266"""
-    counts: Counter = field(default_factory=Counter)
-    """frames, decoded, malformed, unknown, foreign_commands, transport_errors"""
+    joint_jump: str = ""  # set by the reader when a joint's feedback jumped; the arm holds
+    counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign_commands, ...
     unknown_ids: Counter = field(default_factory=Counter)
-    """how often each unknown ID arrived"""
-    last_error: str = ""
-    """the last transport error the reader saw"""
+    last_error: str = ""  # the last transport error the reader saw
 
     def ages(self, now: float) -> dict[str, float]:
         """Seconds since each kind of feedback arrived (inf if never); a pose counts from its oldest frame."""
         return {"status": now - self.status_t, "ee_pose": now - float(self.ee_pose_t.min()),
-                "joints": now - float(self.joints_t.min()), "gripper": now - self.gripper_t,
-                "drivers": now - float(self.low_speed_t.min())}
+                "joints": now - float(self.joints_t.min()), "drivers": now - float(self.low_speed_t.min())}
 
     @property
     def motors_enabled(self) -> list[bool]:
-        """Driver-enabled bit of each motor 1..6 (False if not heard from)."""
         return [bool(m and m.enabled) for m in self.low_speed]
 
 
 @contextlib.contextmanager
 def _ctrl_c_deferred():
-    """Hold back Ctrl-C (SIGINT) until the block is done, so a frame group goes out whole; the
-    KeyboardInterrupt is raised right after. Only the main thread receives signals in Python."""
+    """Hold back Ctrl-C until the block is done, so a frame group goes out whole (main thread only)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -1344,87 +917,58 @@ def _ctrl_c_deferred():
         yield
     finally:
         signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
-        if caught:
-            if callable(previous):
-                previous(signal.SIGINT, None)
-            elif previous != signal.SIG_IGN:
-                raise KeyboardInterrupt
+        if caught and previous != signal.SIG_IGN:
+            previous(signal.SIGINT, None) if callable(previous) else signal.default_int_handler(signal.SIGINT, None)
 
 
 class PiperArm:
-    """A PIPER behind a Transport, with safety on by default.
-
-        arm = PiperArm(SocketCANBus("can0"))
-        arm.connect()                      # background reader; raises if no feedback
-        arm.enable()                       # 0x471 until all six drivers report enabled
-        arm.enter_can_control(MOVE_P, 30)  # 0x151
-        arm.move_to_pose([0.2, 0, 0.25, math.pi, 0.8, math.pi], gripper_m=0.07)
-        arm.stop(); arm.close()            # hold, then stop the threads (motors stay on)
-
-    Every move checks, in order: watchdog hold, fresh feedback, not a teach-input arm, no other
-    commander on the bus, arm_status normal, all drivers enabled (skipped in a dry run); then clips
-    (or refuses) the target per SafetyLimits, waits for the rate limit, and sends one frame group
-    that Ctrl-C cannot cut. The watchdog holds the measured pose when commands stop for
-    policy_timeout_s, and stops sending when feedback goes stale.
-    """
+    """A PIPER behind a Transport, with safety on: connect() starts the reader and watchdog, enable(),
+    enter_can_control() (confirmed from 0x2A1), move_to_pose() per step, stop() to hold, close()."""
 
     def __init__(self, transport: Transport, limits: SafetyLimits | None = None, dry_run: bool = False, echo=print):
-        self.transport = transport
-        self.limits = limits or SafetyLimits()
-        self.dry_run = dry_run  # print frames instead of sending them; feedback is still read
-        self.dry_run_frames: list[Frame] = []
-        self.clipped = 0  # commands a limit changed
-        self._echo = echo
-        self._state = PiperState()
-        self._state_lock = threading.Lock()
+        self.transport, self.limits, self.dry_run, self._echo = transport, limits or SafetyLimits(), dry_run, echo
+        self.dry_run_frames: list[Frame] = []  # what a dry run would have sent
+        self.clipped, self.last_clip = 0, ""  # commands a limit changed, and why the last one was
+        self._state, self._state_lock = PiperState(), threading.Lock()
         self._send_lock = threading.RLock()  # one frame group at a time (main thread vs watchdog)
-        self._move_mode: int | None = None
-        self._speed_pct = 0
-        self._hold_reason: str | None = None
-        self._armed = False  # a motion command was sent and the watchdog is watching
-        self._last_command_t = -math.inf
-        self._last_rate_t = -math.inf
-        self._foreign_t = -math.inf
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-
-    # --- reading
+        self._speed_pct, self._target, self.hold_reason = 0, None, None
+        self._armed = False  # a motion command went out and the watchdog is watching
+        self._last_command_t = self._foreign_t = -math.inf
+        self._stop, self._threads = threading.Event(), []
 
     def state(self) -> PiperState:
-        """A consistent copy of the latest feedback."""
         with self._state_lock:
-            return copy.deepcopy(self._state)
+            return PiperState(**{k: (v.copy() if hasattr(v, "copy") else v) for k, v in vars(self._state).items()})
 
-    @property
-    def hold_reason(self) -> str | None:
-        """Why the arm is holding (watchdog, stop(), emergency stop), or None."""
-        return self._hold_reason
+    def tip(self, st: PiperState | None = None) -> np.ndarray:
+        """(6,) measured fingertip pose, base frame."""
+        return flange_to_tip((st or self.state()).ee_pose, self.limits.tool_m)
 
     def _reader(self) -> None:
         while not self._stop.is_set():
             try:
-                frame = self.transport.recv(READ_POLL_S)
+                got = self.transport.recv(READ_POLL_S)
             except Exception as e:  # a pulled adapter: count, keep trying; staleness trips the watchdog
                 with self._state_lock:
                     self._state.counts["transport_errors"] += 1
                     self._state.last_error = f"{type(e).__name__}: {e}"
                 self._stop.wait(READ_POLL_S)
                 continue
-            if frame is not None:
-                self._ingest(frame, time.monotonic())
+            if got is not None:
+                self._ingest(*got)
 
-    def _ingest(self, frame: Frame, now: float) -> None:
-        """Fold one received frame into the state. Never raises: bad frames are counted and skipped."""
+    def _ingest(self, frame: Frame, t: float) -> None:
+        """Fold one frame that arrived at t into the state. Never raises: bad frames are counted."""
         with self._state_lock:
             st = self._state
             st.counts["frames"] += 1
             if frame.can_id in COMMAND_IDS:
                 st.counts["foreign_commands"] += 1
-                self._foreign_t = now
+                self._foreign_t = t
                 return
             try:
                 msg = decode(frame)
-            except Exception:  # DecodeError, and anything unforeseen: the reader must never die
+            except Exception:  # PiperError, and anything unforeseen: the reader must never die
                 st.counts["malformed"] += 1
                 return
             if msg is None:
@@ -1433,63 +977,49 @@ class PiperArm:
                 return
             st.counts["decoded"] += 1
             if isinstance(msg, ArmStatus):
-                st.status, st.status_t = msg, now
-            elif isinstance(msg, EndPosePart):
-                st.ee_pose[msg.first_axis:msg.first_axis + 2] = msg.values
-                st.ee_pose_t[msg.first_axis // 2] = now
-            elif isinstance(msg, JointPart):
-                st.joints[msg.first_joint:msg.first_joint + 2] = msg.values
-                st.joints_t[msg.first_joint // 2] = now
+                st.status, st.status_t = msg, t
+            elif isinstance(msg, Part):
+                values, times = (st.ee_pose, st.ee_pose_t) if msg.kind == "ee_pose" else (st.joints, st.joints_t)
+                old, fresh = values[msg.first:msg.first + 2], t - times[msg.first // 2] < 0.1
+                jump = np.abs(wrap_angle(np.subtract(msg.values, old))).max()
+                if msg.kind == "joints" and fresh and jump > self.limits.joint_jump_rad and not st.joint_jump:
+                    st.joint_jump = f"J{msg.first + 1}/J{msg.first + 2} feedback jumped {jump:.2f} rad between frames"
+                values[msg.first:msg.first + 2], times[msg.first // 2] = msg.values, t
             elif isinstance(msg, GripperFeedback):
-                st.gripper, st.gripper_t = msg, now
-            elif isinstance(msg, MotorHighSpeed):
-                st.high_speed[msg.motor - 1] = msg
-            elif isinstance(msg, MotorLowSpeed):
-                st.low_speed[msg.motor - 1] = msg
-                st.low_speed_t[msg.motor - 1] = now
+                st.gripper, st.gripper_t = msg, t
+            else:
+                st.low_speed[msg.motor - 1], st.low_speed_t[msg.motor - 1] = msg, t
 
     def connect(self, timeout_s: float = 2.0) -> PiperState:
-        """Start the background reader and watchdog; wait for status, pose and joint feedback."""
+        """Start the reader and watchdog threads; wait for status, pose and joint feedback."""
         if not self._threads:
-            for target, name in ((self._reader, "piper-reader"), (self._watchdog, "piper-watchdog")):
-                thread = threading.Thread(target=target, name=name, daemon=True)
-                thread.start()
-                self._threads.append(thread)
-        needed = ("status", "ee_pose", "joints")
+            for target in (self._reader, self._watchdog):
+                self._threads.append(threading.Thread(target=target, daemon=True))
+                self._threads[-1].start()
         deadline = time.monotonic() + timeout_s
         while True:
             st = self.state()
-            ages = st.ages(time.monotonic())
-            missing = [k for k in needed if ages[k] == math.inf]
+            missing = [k for k in ("status", "ee_pose", "joints") if st.ages(time.monotonic())[k] == math.inf]
             if not missing:
                 return st
             if time.monotonic() > deadline:
-                raise PiperTimeout(self._no_feedback_hint(st, missing, timeout_s))
+                raise PiperError(self._no_feedback_hint(st, missing, timeout_s))
             time.sleep(0.005)
 
     def _no_feedback_hint(self, st: PiperState, missing: list[str], waited: float) -> str:
-        c = st.counts
-        msg = (f"no {', '.join(missing)} feedback from the arm on {self.transport.name} within {waited:.1f} s "
-               f"({c['frames']} frames, {c['malformed']} malformed, {c['unknown']} unknown). ")
-        shifted = sorted(i for i in st.unknown_ids if i in SHIFTED_FEEDBACK_IDS)
+        c, shifted = st.counts, sorted(i for i in st.unknown_ids if i in SHIFTED_FEEDBACK_IDS)
+        msg = (f"no {', '.join(missing)} feedback on {self.transport.name} within {waited:.1f} s ({c['frames']} "
+               f"frames, {c['malformed']} malformed, {c['unknown']} unknown). ")
         if c["frames"] == 0:
-            msg += (f"Nothing arrived at all. Check that the arm is powered on, the CAN-H/CAN-L wiring, and "
-                    f"the bitrate ({PIPER_BITRATE} bit/s: `ip -details link show can0`; a wrong bitrate shows "
-                    "as no frames and ERROR-PASSIVE / BUS-OFF).")
+            msg += (f"Check that the arm is powered on, the CAN-H/CAN-L wiring and the bitrate ({PIPER_BITRATE} "
+                    "bit/s: `ip -details link show can0`).")
         elif shifted:
-            msg += (f"The arm reports on shifted IDs ({', '.join(f'0x{i:03X}' for i in shifted[:4])}): a 0x470 ID "
-                    "offset is set. Send encode_master_slave() (0x470 FC 00 00 00) and power-cycle the arm.")
-        elif c["foreign_commands"]:
-            msg += ("Another node sends motion commands: a teach-input (master) arm is on this bus. Unplug it, or "
-                    "make this arm a motion-output arm with encode_master_slave() (0x470 FC 00 00 00).")
+            msg += (f"The arm reports on shifted IDs (0x{shifted[0]:03X}): a 0x470 ID offset is set; send "
+                    "`cansend can0 470#FC00000000000000` and power-cycle the arm.")
         else:
-            msg += ("Frames arrive but not the arm's feedback: a teach-input (master) arm reports no joints "
-                    "(make it a motion-output arm: 0x470 FC 00 00 00), or another device shares the bus.")
-        if st.last_error:
-            msg += f" Last transport error: {st.last_error}."
-        return msg
-
-    # --- sending
+            msg += ("A teach-input (master) arm reports no joints, or another device shares the bus: make it a "
+                    "motion-output arm (`cansend can0 470#FC00000000000000`).")
+        return msg + (f" Last transport error: {st.last_error}." if st.last_error else "")
 
     def _send_group(self, frames: list[Frame]) -> None:
         """Send frames back to back: no other group in between, no Ctrl-C in the middle."""
@@ -1501,297 +1031,159 @@ class PiperArm:
                 else:
                     self.transport.send(frame)
 
-    def _wait_rate_slot(self) -> None:
-        """Sleep until 1 / max_rate_hz has passed since the last command went out."""
-        wait = self._last_rate_t + 1.0 / self.limits.max_rate_hz - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-
-    def _apply_limits(self, notes: list[str]) -> None:
-        if not notes:
-            return
-        if self.limits.on_violation == "raise":
-            raise SafetyError("; ".join(notes))
-        self.clipped += 1
-        log.debug("safety clip: %s", "; ".join(notes))
-
-    def _check_ready(self, need: str | None) -> PiperState:
-        """Raise SafetyError unless it is safe to command the arm; return the state checked."""
-        if self._hold_reason:
-            raise SafetyError(f"holding ({self._hold_reason}); call resume() once the cause is fixed")
+    def _check_ready(self) -> PiperState:
+        """SafetyError unless it is safe to command the arm now; returns the state checked."""
+        if self.hold_reason:
+            raise SafetyError(f"holding ({self.hold_reason})")
         st, now = self.state(), time.monotonic()
-        ages = st.ages(now)
-        for key in ("status",) + ((need,) if need else ()):
+        ages, s = st.ages(now), st.status
+        for key in ("status", "ee_pose", "joints"):
             if ages[key] > self.limits.feedback_timeout_s:
                 raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old, limit "
                                   f"{self.limits.feedback_timeout_s} s): check the cable and that the arm is on")
-        s = st.status
+        if st.joint_jump:
+            raise SafetyError(st.joint_jump + " (the arm's IK flipped near the base axis?)")
+        for j, ((lo, hi), q) in enumerate(zip(self.limits.joint_limits_rad, st.joints)):
+            if not lo - 0.02 <= q <= hi + 0.02:  # 0.02 rad of feedback noise: J2 and J3 rest at their limit
+                raise SafetyError(f"J{j + 1} reads {math.degrees(q):.1f} deg, beyond its limit "
+                                  f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
         if s.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT:
-            raise SafetyError("this is a teach-input (master) arm and ignores commands: make it a motion-output "
-                              "(normal, slave) arm with encode_master_slave() (0x470 FC 00 00 00), then reset it")
+            raise SafetyError("this is a teach-input (master) arm and ignores commands: make it a motion-output arm "
+                              "(`cansend can0 470#FC00000000000000`), then power-cycle it")
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
-            raise SafetyError(f"the arm is under {CTRL_MODE_NAMES.get(s.ctrl_mode, s.ctrl_mode)} control, not CAN; "
-                              "end that mode on the arm first")
+            raise SafetyError(f"the arm is under {CTRL_MODE_NAMES.get(s.ctrl_mode, s.ctrl_mode)} control; end it first")
         if now - self._foreign_t < FOREIGN_COMMAND_WINDOW_S:
-            raise SafetyError("another node is sending motion commands on this bus (a teach-input arm still cabled "
-                              "in, or another program): unplug it or stop it")
-        if s.arm_status != ARM_NORMAL:
-            raise SafetyError(f"the arm reports '{ARM_STATUS_NAMES.get(s.arm_status, hex(s.arm_status))}' "
-                              f"(arm_status 0x{s.arm_status:02X}): remove the cause; after a quick stop the SDK "
-                              "needs a reset (0x150 02, motors lose power: support the arm) and enable() again")
-        if s.comm_error_joints:
-            raise SafetyError(f"joints {s.comm_error_joints} report a communication error (0x2A1 err_code)")
-        if not self.dry_run:
-            if ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not all(st.motors_enabled):
-                off = [j + 1 for j, on in enumerate(st.motors_enabled) if not on]
-                raise SafetyError(f"drivers {off or 'all'} are not reported enabled: call enable() first")
+            raise SafetyError("another node sends motion commands on this bus (a teach-input arm or another "
+                              "program): unplug it or stop it")
+        if s.arm_status != ARM_NORMAL or s.comm_error_joints:
+            raise SafetyError(f"the arm reports '{ARM_STATUS_NAMES.get(s.arm_status, hex(s.arm_status))}'"
+                              f"{f', comm error on J{s.comm_error_joints}' if s.comm_error_joints else ''}; after a "
+                              "quick stop only a reset (0x150 02, THE ARM DROPS: support it) or a power cycle clears it")
+        if not self.dry_run and (ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not all(st.motors_enabled)):
+            raise SafetyError("the drivers are not all reported enabled: enable() first")
         return st
 
     def enable(self, timeout_s: float = 5.0) -> None:
-        """Send 0x471 07 02 every 10 ms until all six drivers report enabled in 0x261-0x266 frames that
-        arrived after we started (the SDK's EnablePiper loop), then clear the gripper's errors."""
-        st = self.state()
-        if st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT:
-            raise SafetyError("this is a teach-input (master) arm: make it a motion-output arm first "
-                              "(encode_master_slave(), 0x470 FC 00 00 00)")
+        """0x471 07 02 every 10 ms until all six drivers report enabled in frames that arrived after we
+        started (the SDK's EnablePiper loop). The gripper is left as it is: it may hold an object."""
         t0 = time.monotonic()
-        while True:
+        while not self.dry_run:
+            st = self.state()
+            if st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT:
+                raise SafetyError("this is a teach-input (master) arm: make it a motion-output arm first "
+                                  "(`cansend can0 470#FC00000000000000`)")
+            if all(st.low_speed_t > t0) and all(st.motors_enabled):
+                return
+            if time.monotonic() - t0 > timeout_s:
+                raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check the arm's stop "
+                                 "button, its 24 V supply and `python piper.py status`")
             self._send_group([encode_enable(True)])
-            if self.dry_run:
-                self._echo("dry-run  (not waiting for the drivers to report enabled)")
-                break
-            st = self.state()
-            fresh = st.low_speed_t > t0
-            if all(fresh) and all(st.motors_enabled):
-                break
-            if time.monotonic() - t0 > timeout_s:
-                off = [j + 1 for j in range(6) if not (fresh[j] and st.motors_enabled[j])]
-                raise PiperTimeout(
-                    f"drivers {off} did not report enabled within {timeout_s} s. Check the arm's emergency-stop "
-                    "button, its 24 V supply, and `python piper.py status` (an error state needs a reset first)")
             time.sleep(ENABLE_RETRY_S)
-        self._send_group([encode_gripper(0.0, self.limits.gripper_effort_nm, enable=False, clear_error=True)])
+        self._send_group([encode_enable(True)])
 
-    def disable(self, timeout_s: float = 5.0) -> None:
-        """Send 0x471 07 01 until no driver reports enabled. THE MOTORS LOSE POWER: support the arm first."""
-        with self._send_lock:
-            self._armed = False
-        t0 = time.monotonic()
+    def enter_can_control(self, speed_pct: float = 30.0, timeout_s: float = 1.0) -> None:
+        """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both (or PiperError)."""
+        frame, t0 = encode_mode(MOVE_P, speed_pct), time.monotonic()
+        self._check_ready()
         while True:
-            self._send_group([encode_enable(False)])
-            if self.dry_run:
-                return
-            st = self.state()
-            if all(st.low_speed_t > t0) and not any(st.motors_enabled):
-                return
-            if time.monotonic() - t0 > timeout_s:
-                raise PiperTimeout(f"drivers still report enabled after {timeout_s} s of disable commands")
-            time.sleep(ENABLE_RETRY_S)
-
-    def enter_can_control(self, move_mode: int = MOVE_P, speed_pct: float = 30.0) -> None:
-        """0x151: CAN command control in MOVE_P / MOVE_L (for move_to_pose) or MOVE_J (move_to_joints).
-        The frame is re-sent before every target, as the SDK demos do."""
-        frame = encode_mode(move_mode, speed_pct)  # validates both
-        self._check_ready(need=None)
-        self._send_group([frame])
-        self._move_mode, self._speed_pct = move_mode, frame.data[2]
-
-    def _commanded(self) -> None:
-        self._last_command_t = self._last_rate_t = time.monotonic()  # after the send: spacing is send to send
-        self._armed = True
-
-    def move_to_pose(self, pose: Sequence[float], gripper_m: float | None = None) -> np.ndarray:
-        """Target the flange pose (x y z m, rx ry rz rad), optionally with a gripper width (m).
-        Returns the pose actually sent, after the safety limits."""
-        if self._move_mode not in (MOVE_P, MOVE_L):
-            raise PiperError("move_to_pose needs MOVE P or MOVE L: call enter_can_control(MOVE_P) first")
-        self._wait_rate_slot()
-        with self._send_lock:
-            st = self._check_ready(need="ee_pose")
-            target, notes = limit_pose_target(pose, st.ee_pose, self.limits)
-            frames = [encode_mode(self._move_mode, self._speed_pct), *encode_end_pose(*target)]
-            if gripper_m is not None:
-                width, more = limit_gripper(gripper_m, self.limits)
-                notes += more
-                frames.append(encode_gripper(width, self.limits.gripper_effort_nm))
-            self._apply_limits(notes)
-            try:
-                self._send_group(frames)
-            finally:  # even when Ctrl-C follows the (whole) group, the watchdog must know a target went out
-                self._commanded()
-        return target
-
-    def move_to_joints(self, q: Sequence[float], gripper_m: float | None = None) -> np.ndarray:
-        """Target joint angles J1..J6 (rad). The forward kinematics of the target must lie in the
-        workspace box (a joint target cannot be clipped into a box, so this one always refuses)."""
-        if self._move_mode != MOVE_J:
-            raise PiperError("move_to_joints needs MOVE J: call enter_can_control(MOVE_J) first")
-        self._wait_rate_slot()
-        with self._send_lock:
-            st = self._check_ready(need="joints")
-            target, notes = limit_joint_target(q, st.joints, self.limits)
-            xyz = forward_kinematics(target)[:3]
-            if np.any(xyz < self.limits.workspace_min_m) or np.any(xyz > self.limits.workspace_max_m):
-                raise SafetyError(f"joint target puts the flange at {np.round(xyz, 4).tolist()} m, outside the "
-                                  f"workspace box {self.limits.workspace_min_m}..{self.limits.workspace_max_m}")
-            frames = [encode_mode(MOVE_J, self._speed_pct), *encode_joints(target)]
-            if gripper_m is not None:
-                width, more = limit_gripper(gripper_m, self.limits)
-                notes += more
-                frames.append(encode_gripper(width, self.limits.gripper_effort_nm))
-            self._apply_limits(notes)
-            try:
-                self._send_group(frames)
-            finally:  # even when Ctrl-C follows the (whole) group, the watchdog must know a target went out
-                self._commanded()
-        return target
-
-    def set_gripper(self, width_m: float, effort_nm: float | None = None) -> float:
-        """Gripper opening (m, 0 closed .. gripper_max_m open), effort limit in N*m. Returns the width sent."""
-        self._wait_rate_slot()
-        with self._send_lock:
-            self._check_ready(need=None)
-            width, notes = limit_gripper(width_m, self.limits)
-            effort = self.limits.gripper_effort_nm if effort_nm is None else effort_nm
-            frame = encode_gripper(width, effort)
-            self._apply_limits(notes)
             self._send_group([frame])
-            self._last_command_t = self._last_rate_t = time.monotonic()  # a heartbeat; does not arm the watchdog
-        return width
+            st = self.state()
+            if self.dry_run or (st.status_t > t0 and (st.status.ctrl_mode, st.status.mode_feed) == (CTRL_CAN, MOVE_P)):
+                break
+            if time.monotonic() - t0 > timeout_s:
+                raise PiperError(f"the arm did not switch to CAN control in MOVE P within {timeout_s} s (it reports "
+                                 f"{st.status.describe()}): check the teach pendant and `python piper.py status`")
+            time.sleep(0.05)
+        self._speed_pct = frame.data[2]
 
-    # --- stopping
+    def move_to_pose(self, pose, gripper_m: float | None = None) -> np.ndarray:
+        """Target the fingertip pose (base frame, xyz m, flange rx ry rz rad) and optionally a gripper
+        opening (m). Returns the pose sent after limit_target; waits for the rate limit."""
+        time.sleep(max(0.0, self._last_command_t + 1.0 / self.limits.max_rate_hz - time.monotonic()))
+        with self._send_lock:
+            st = self._check_ready()
+            target, notes = limit_target(pose, self.tip(st), self._target, self.limits)
+            frames = [encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(*tip_to_flange(target, self.limits.tool_m))]
+            if gripper_m is not None:
+                frames.append(encode_gripper(min(max(gripper_m, 0.0), GRIPPER_OPEN_M), self.limits.gripper_effort_nm))
+            if notes:
+                self.clipped, self.last_clip = self.clipped + 1, "; ".join(notes)
+                if self.clipped == 1:
+                    log.info("piper: clipped: %s", self.last_clip)
+            try:
+                self._send_group(frames)
+            finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know a target went out
+                self._last_command_t, self._armed, self._target = time.monotonic(), True, target
+        return target
 
     def _hold(self, reason: str, send_target: bool = True) -> None:
-        """Stop sending new targets; if feedback is fresh, target the measured pose so the arm stops there."""
+        """Stop taking targets; with fresh feedback, target the measured pose (the re-anchor) so the arm stops there."""
         with self._send_lock:
-            if self._hold_reason:
+            if self.hold_reason:
                 return
-            self._hold_reason, self._armed = reason, False
+            self.hold_reason, self._armed = reason, False
             log.warning("piper: holding: %s", reason)
             st = self.state()
-            ages = st.ages(time.monotonic())
-            need = "joints" if self._move_mode == MOVE_J else "ee_pose"
-            fresh = max(ages["status"], ages[need]) <= self.limits.feedback_timeout_s
-            if not (send_target and fresh and self._move_mode is not None and st.status.arm_status == ARM_NORMAL):
-                return  # nothing trustworthy to send: the arm keeps its last target
-            if self._move_mode == MOVE_J:
-                frames = [encode_mode(MOVE_J, self._speed_pct), *encode_joints(st.joints)]
-            else:
-                frames = [encode_mode(self._move_mode, self._speed_pct), *encode_end_pose(*st.ee_pose)]
-            try:
-                self._send_group(frames)
-            except Exception as e:
-                log.error("piper: could not send the hold target: %s", e)
+            fresh = max(st.ages(time.monotonic())[k] for k in ("status", "ee_pose")) <= self.limits.feedback_timeout_s
+            if send_target and fresh and self._target is not None and st.status.arm_status == ARM_NORMAL:
+                try:
+                    self._send_group([encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(*st.ee_pose)])
+                except Exception as e:
+                    log.error("piper: could not send the hold target: %s", e)
 
     def _watchdog(self) -> None:
         while not self._stop.wait(WATCHDOG_PERIOD_S):
-            if not self._armed or self._hold_reason:
-                continue
-            now = time.monotonic()
-            ages = self.state().ages(now)
-            need = "joints" if self._move_mode == MOVE_J else "ee_pose"
-            stale = max(ages["status"], ages[need])
-            if stale > self.limits.feedback_timeout_s:
-                self._hold(f"watchdog: feedback stale for {stale:.2f} s", send_target=False)
-            elif now - self._last_command_t > self.limits.policy_timeout_s:
-                self._hold(f"watchdog: no command for {now - self._last_command_t:.2f} s (policy stalled?)")
+            try:
+                if not self._armed or self.hold_reason:
+                    continue
+                st, now = self.state(), time.monotonic()
+                stale = max(st.ages(now)[k] for k in ("status", "ee_pose", "joints"))
+                if stale > self.limits.feedback_timeout_s:
+                    self._hold(f"watchdog: feedback stale for {stale:.2f} s", send_target=False)
+                elif st.joint_jump:
+                    self._hold(f"watchdog: {st.joint_jump}")
+                elif now - self._last_command_t > self.limits.policy_timeout_s:
+                    self._hold(f"watchdog: no command for {now - self._last_command_t:.2f} s (policy stalled?)")
+            except Exception as e:  # the watchdog must outlive any bug: hold without sending, keep watching
+                self._hold(f"watchdog error {type(e).__name__}: {e}", send_target=False)
 
     def stop(self) -> None:
-        """Hold: target the measured pose (motors stay on) and refuse new moves until resume()."""
+        """Hold: the measured pose becomes the target (motors stay on); moves are refused from now on."""
         self._hold("stop() called")
 
-    def resume(self) -> None:
-        """Clear a hold; the next move is checked as usual."""
-        with self._send_lock:
-            self._hold_reason = None
-            self._last_command_t = time.monotonic()
-
-    def emergency_stop(self) -> None:
-        """0x150 01, sent at once whatever the state. The SDK then needs reset() and two enables to move again."""
-        with self._send_lock:
-            self._send_group([encode_estop()])
-            self._hold_reason, self._armed = "emergency stop", False
-
-    def reset(self) -> None:
-        """0x150 02: clears errors, and THE MOTORS LOSE POWER, THE ARM FALLS. Support it first; enable() after."""
-        with self._send_lock:
-            self._send_group([encode_reset()])
-            self._hold_reason, self._armed, self._move_mode = None, False, None
-
     def close(self) -> None:
-        """Stop the reader and watchdog and close the transport. Does not disable: the motors stay on."""
+        """Stop the threads and close the transport. Never disables: the motors stay on."""
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=1.0)
         self.transport.close()
 
-    def __enter__(self) -> PiperArm:
-        return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            if self._armed:
-                self.stop()
-        finally:
-            self.close()
-
-
-def format_state(st: PiperState, now: float | None = None) -> str:
+def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
     """Human-readable feedback, as `python piper.py status` prints it."""
-    now = time.monotonic() if now is None else now
-    ages = st.ages(now)
-    c = st.counts
-    lines = [f"frames: {c['frames']} ({c['decoded']} decoded, {c['malformed']} malformed, {c['unknown']} unknown, "
-             f"{c['foreign_commands']} from another commander)"]
+    c, lines = st.counts, []
+    lines.append(f"frames: {c['frames']} ({c['decoded']} decoded, {c['malformed']} malformed, {c['unknown']} unknown, "
+                 f"{c['foreign_commands']} from another commander)")
     if st.status:
-        s = st.status
-        lines.append(f"arm:     {s.describe()}")
-        if s.angle_limit_joints or s.comm_error_joints:
-            lines.append(f"errors:  angle over limit on J{s.angle_limit_joints}, comm error on J{s.comm_error_joints}")
-    if ages["joints"] < math.inf:
-        lines.append("joints:  " + "  ".join(f"J{j + 1} {math.degrees(v):8.2f}" for j, v in enumerate(st.joints))
-                     + "  deg")
-    if ages["ee_pose"] < math.inf:
-        p = st.ee_pose
-        lines.append(f"pose:    x {p[0] * 1e3:8.2f}  y {p[1] * 1e3:8.2f}  z {p[2] * 1e3:8.2f} mm   rx "
-                     f"{math.degrees(p[3]):8.2f}  ry {math.degrees(p[4]):8.2f}  rz {math.degrees(p[5]):8.2f} deg")
+        lines.append(f"arm:     {st.status.describe()}")
+    lines.append("joints:  " + "  ".join(f"J{j + 1} {math.degrees(v):7.2f}" for j, v in enumerate(st.joints)) + "  deg")
+    for name, p in (("flange", st.ee_pose), ("tip", flange_to_tip(st.ee_pose, tool_m))):
+        lines.append(f"{name + ':':8s} x {p[0] * 1e3:7.1f}  y {p[1] * 1e3:7.1f}  z {p[2] * 1e3:7.1f} mm   rx "
+                     f"{math.degrees(p[3]):7.2f}  ry {math.degrees(p[4]):7.2f}  rz {math.degrees(p[5]):7.2f} deg")
     if st.gripper:
         g = st.gripper
-        faults = f", faults: {', '.join(g.faults)}" if g.faults else ""
-        lines.append(f"gripper: {g.width_m * 1e3:.2f} mm, effort {g.effort_nm:.3f} N*m, "
-                     f"{'enabled' if g.enabled else 'disabled'}{faults}")
+        lines.append(f"gripper: {g.width_m * 1e3:.1f} mm, {'enabled' if g.enabled else 'disabled'} {g.faults or ''}")
     if any(st.low_speed):
-        on_off = [f"J{j + 1} {'on ' if on else 'off'}" for j, on in enumerate(st.motors_enabled)]
-        lines.append("drivers: " + "  ".join(on_off))
-        lows = [m for m in st.low_speed if m]
-        lines.append(f"         {min(m.bus_voltage_v for m in lows):.1f} V, driver up to "
-                     f"{max(m.driver_temp_c for m in lows):.0f} C, "
-                     f"motor up to {max(m.motor_temp_c for m in lows):.0f} C")
-        faults = {f"J{m.motor}": m.faults for m in lows if m.faults}
-        if faults:
-            lines.append(f"faults:  {faults}")
+        lines.append("drivers: " + "  ".join(f"J{j + 1} {'on ' if on else 'off'}" for j, on in enumerate(st.motors_enabled))
+                     + "  " + str({f"J{m.motor}": m.faults for m in st.low_speed if m and m.faults} or ""))
     return "\n".join(lines)
 
 
 # =================================================================================================
-# 6. CLI: status, run (the policy loop), estop
+# 7. Cameras, policy glue, the control loop
 # =================================================================================================
-
-# --- Cameras: OpenCV if installed (imported lazily), or blank frames.
-
-
-def _import_cv2():
-    try:
-        import cv2
-    except ImportError as e:
-        raise PiperError("OpenCV is not installed: `pip install opencv-python` (or pass --third-cam blank "
-                         "--wrist-cam blank to try the loop without cameras)") from e
-    return cv2
-
-
 class BlankCamera:
-    """Black 480x640 frames, for --sim and plumbing checks."""
-
+    """Black frames, for --sim and dry runs without cameras."""
     name = "blank"
 
     def read(self) -> np.ndarray:
@@ -1802,14 +1194,29 @@ class BlankCamera:
 
 
 class OpenCVCamera:
-    """An OpenCV capture: a device index ("0") or a path / URL. read() gives (H, W, 3) uint8 RGB."""
+    """A V4L2 / OpenCV capture with its mode set and checked: width x height, FOURCC, a one-frame buffer
+    (the default queue of ~4 frames adds ~100 ms of lag). read() gives (H, W, 3) uint8 RGB."""
 
-    def __init__(self, source: str):
-        cv2 = _import_cv2()
-        self.name = source
-        self._cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
+    def __init__(self, source: str, width: int = 640, height: int = 480, fourcc: str = "MJPG"):
+        try:
+            import cv2
+        except ImportError as e:
+            raise PiperError("OpenCV is not installed: `pip install opencv-python`") from e
+        self.name, self._cap = source, cv2.VideoCapture(int(source) if source.isdigit() else source)
         if not self._cap.isOpened():
-            raise PiperError(f"cannot open camera {source!r}: check `ls /dev/video*` and that no other program uses it")
+            raise PiperError(f"cannot open camera {source!r}: check `v4l2-ctl --list-devices`")
+        self._cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+        self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+        self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        if not self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1) or self._cap.get(cv2.CAP_PROP_BUFFERSIZE) != 1:
+            log.warning("piper: camera %s keeps its own frame queue (lag up to ~100 ms)", source)
+        ok, bgr = self._cap.read()
+        if not ok or bgr is None:  # /dev/video1, /dev/video3 ... are often metadata nodes without frames
+            raise PiperError(f"camera {source!r} delivers no frames (a metadata node? `v4l2-ctl --list-devices` "
+                             "lists the capture node of each camera first)")
+        if bgr.shape[:2] != (height, width):
+            raise PiperError(f"camera {source!r} gives {bgr.shape[1]}x{bgr.shape[0]}, not {width}x{height} {fourcc}: "
+                             f"pick a mode from `v4l2-ctl -d {source} --list-formats-ext`")
 
     def read(self) -> np.ndarray:
         ok, bgr = self._cap.read()
@@ -1821,105 +1228,138 @@ class OpenCVCamera:
         self._cap.release()
 
 
-def open_camera(source: str):
-    return BlankCamera() if source == "blank" else OpenCVCamera(source)
-
-
 def square_resize(image: np.ndarray, size: int) -> np.ndarray:
-    """(H, W, 3) uint8 -> (size, size, 3) uint8: centre-crop to a square, then resize (OpenCV's INTER_AREA
-    when OpenCV is installed, else nearest neighbour). Resize as your training data was resized."""
+    """(H, W, 3) uint8 -> (size, size, 3) uint8: centre square crop, then nearest-neighbour resize."""
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3:
         raise PiperError(f"camera frame must be (H, W, 3), got {img.shape}")
     h, w = img.shape[:2]
     s = min(h, w)
-    img = img[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s]  # (s, s, 3)
-    try:
-        import cv2
-        return cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA).astype(np.uint8)
-    except ImportError:
-        idx = ((np.arange(size) + 0.5) * s / size).astype(int)  # centre of each output pixel
-        return np.ascontiguousarray(img[idx][:, idx]).astype(np.uint8)
-
-
-# --- Policy glue: the only place that touches acvla.py (imported lazily: piper.py needs no torch).
+    idx = ((np.arange(size) + 0.5) * s / size).astype(int)  # centre of each output pixel
+    return np.ascontiguousarray(img[(h - s) // 2 + idx][:, (w - s) // 2 + idx]).astype(np.uint8)
 
 
 def load_policy(ckpt: str, device: str = "cpu"):
-    """acvla.load_policy(ckpt, device) -> object with .image_size (int S) and .act(obs, instruction) -> (7,)."""
+    """acvla.load_policy(ckpt, device) -> .image_size, .act(obs, instruction) -> (7,), .reset(), .control_hz."""
     if ckpt == "demo":
         return DemoPolicy()
     try:
-        import acvla
+        import acvla  # lazily: status, ready and estop need no torch
     except ImportError as e:
-        raise PiperError(f"cannot import acvla.py ({e}): run from the repository root with its requirements "
-                         "installed (`pip install -r requirements.txt`), or use --ckpt demo") from e
+        raise PiperError(f"cannot import acvla.py ({e}): run from the repository root with its requirements") from e
     if not hasattr(acvla, "load_policy"):
-        raise PiperError("acvla.py has no load_policy(ckpt_path, device): update your checkout of the repository")
+        raise PiperError("acvla.py has no load_policy(ckpt, device): update your checkout")
     return acvla.load_policy(ckpt, device=device)
 
 
 class DemoPolicy:
-    """A stand-in policy for plumbing checks (--ckpt demo): a 1 cm circle in the horizontal plane,
-    40 steps per turn, gripper open for the first half turn and closed for the second."""
-
-    image_size = 64
+    """--ckpt demo: a 1 cm circle in the table plane, 40 steps per turn, open then closed each half turn."""
+    image_size, control_hz = 64, 20
 
     def __init__(self):
+        self.k = 0
+
+    def reset(self) -> None:
         self.k = 0
 
     def act(self, obs: dict, instruction: str) -> np.ndarray:
         a0, a1 = 2 * math.pi * self.k / 40, 2 * math.pi * (self.k + 1) / 40
         self.k += 1
-        d = 0.01 * np.array([math.cos(a1) - math.cos(a0), math.sin(a1) - math.sin(a0)])
-        return np.array([d[0], d[1], 0.0, 0.0, 0.0, 0.0, -1.0 if (self.k - 1) % 40 < 20 else 1.0], np.float32)
+        return np.array([0.01 * (math.cos(a1) - math.cos(a0)), 0.01 * (math.sin(a1) - math.sin(a0)), 0, 0, 0, 0,
+                         -1.0 if (self.k - 1) % 40 < 20 else 1.0], np.float32)
 
 
-def make_observation(third: np.ndarray, wrist: np.ndarray, st: PiperState, image_size: int) -> dict:
-    """The policy's input: {"third", "wrist": uint8 (S, S, 3) RGB, "ee_pose": float32 (6,) m + rad,
-    "gripper": float32 () opening in m}."""
-    return {"third": square_resize(third, image_size), "wrist": square_resize(wrist, image_size),
-            "ee_pose": st.ee_pose.astype(np.float32),
-            "gripper": np.asarray(st.gripper.width_m if st.gripper else 0.0, dtype=np.float32)}
-
-
-def action_to_targets(action, ee_pose) -> tuple[np.ndarray, float]:
-    """(7,) action -> (pose target (6,), gripper width m). pose = ee_pose + [dx dy dz (m), drx dry drz (rad)]
-    per step, angles wrapped; width = GRIPPER_OPEN_M * (1 - g) / 2 with g clipped to [-1 open, +1 closed]."""
+def step_target(target_w, action, rate_hz: float, max_speed_m_s: float, max_rot_speed: float,
+                free_rotation: bool) -> tuple[np.ndarray, float]:
+    """Held target (6,) world + action (7,) -> (next held target, gripper opening m), as the simulator's
+    step: target += delta, here at most max_speed / rate (m, Euclidean) and max_rot_speed / rate (rad,
+    per angle; 0 unless free_rotation, since the demos hold the gripper pointing down). The simulator
+    closes the gripper for grip > 0, else opens it."""
     a = np.asarray(action, dtype=float).reshape(-1)
-    if a.shape != (7,):
-        raise PiperError(f"the policy returned an action of shape {np.asarray(action).shape}, expected (7,)")
-    if not np.all(np.isfinite(a)):
-        raise SafetyError(f"the policy returned a non-finite action {a.tolist()}")
-    pose = np.asarray(ee_pose, dtype=float) + a[:6]
-    pose[3:] = wrap_angle(pose[3:])
-    g = float(np.clip(a[6], -1.0, 1.0))
-    return pose, GRIPPER_OPEN_M * (1.0 - g) / 2.0
+    if a.shape != (7,) or not np.all(np.isfinite(a)):
+        raise SafetyError(f"the policy returned {a.tolist()}, not 7 finite numbers")
+    d, cap = a[:3], max_speed_m_s / rate_hz
+    d = d * min(1.0, cap / max(float(np.linalg.norm(d)), 1e-12))
+    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz) if free_rotation else np.zeros(3)
+    return np.r_[target_w[:3] + d, target_w[3:] + rot], (0.0 if a[6] > 0 else GRIPPER_OPEN_M)
 
 
-def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, rate_hz: float = 10.0,
-               max_steps: int | None = None, speed_pct: float = 30.0, echo=print) -> int:
-    """Enable, enter MOVE P, then at rate_hz: read cameras + feedback, act, send the targets. Returns
-    the number of steps done. Any exit (the end, an error, Ctrl-C) holds the arm; it stays enabled."""
+@dataclass
+class RunConfig:
+    """How the loop maps the policy onto the arm (validated by the CLI)."""
+    world_yaw_rad: float = math.pi / 2  # rotation about z from the world frame to the base frame
+    world_origin_m: tuple = (0.35, 0.0, 0.0)  # the world origin in the base frame (z = the table top)
+    ready_w: tuple = SIM_HOME_W  # fingertip ready point, world frame, gripper pointing down
+    rate_hz: float = 20.0  # steps per second: the checkpoint's control rate
+    max_speed_m_s: float = 0.15  # fingertip speed cap (the demos cruise at 0.3-0.4 m/s)
+    max_rot_speed: float = 0.5  # rad/s, with free_rotation
+    free_rotation: bool = False  # apply the policy's rotation outputs (noise for demos without rotation)
+    speed_pct: float = 30.0  # the PIPER's own speed percent in MOVE P
+
+
+def ready_pose_b(cfg: RunConfig) -> np.ndarray:
+    return world_to_base([*cfg.ready_w, 0.0, 0.0, 0.0], cfg.world_yaw_rad, np.asarray(cfg.world_origin_m))
+
+
+def at_pose(arm: PiperArm, pose_b, tol_m: float = 0.005, tol_rad: float = 0.05) -> bool:
+    d = arm.tip() - pose_b
+    return bool(np.linalg.norm(d[:3]) <= tol_m and np.abs(wrap_angle(d[3:])).max() <= tol_rad)
+
+
+def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: float = 30.0, echo=print) -> None:
+    """Stream a straight line (every guard on) from the measured fingertip pose to the ready pose at
+    speed_m_s, then wait until the arm reports it there (5 mm, 3 deg) and at target; else PiperError."""
+    goal = ready_pose_b(cfg)
+    limit_target(goal, goal, None, arm.limits)  # the ready pose itself must pass the keep-out
+    if not (np.all(goal[:3] >= arm.limits.box_min_m) and np.all(goal[:3] <= arm.limits.box_max_m)):
+        raise PiperError(f"the ready fingertip {np.round(goal[:3], 3).tolist()} m (base) is outside the box")
     arm.enable()
-    arm.enter_can_control(MOVE_P, speed_pct)
-    period, step = 1.0 / rate_hz, 0
-    next_t = time.monotonic()
+    arm.enter_can_control(cfg.speed_pct)
+    start, deadline = arm.tip(), time.monotonic() + timeout_s
+    n = max(1, int(math.ceil(np.linalg.norm(goal[:3] - start[:3]) / speed_m_s * 20)))  # 20 Hz steps
+    dang = wrap_angle(goal[3:] - start[3:])
+    echo(f"ready: {np.linalg.norm(goal[:3] - start[:3]) * 1e3:.0f} mm in {n / 20:.1f} s")
+    for k in range(1, n + 1):
+        arm.move_to_pose(np.r_[start[:3] + (goal[:3] - start[:3]) * k / n, start[3:] + dang * k / n])
+        time.sleep(0.05)
+    while not arm.dry_run and not (at_pose(arm, goal) and arm.state().status.motion_status == 0):
+        if time.monotonic() > deadline:
+            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s (fingertip at "
+                             f"{np.round(arm.tip()[:3], 3).tolist()} m)")
+        arm.move_to_pose(goal)  # keeps the watchdog fed while the arm settles
+        time.sleep(0.05)
+    echo(f"ready: fingertip at {np.round(arm.tip()[:3] * 1e3, 1).tolist()} mm (base frame), confirmed")
+
+
+def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cfg: RunConfig,
+               max_steps: int | None = None, echo=print) -> int:
+    """From the ready pose, at cfg.rate_hz: observe, act, step the held target, send it. Returns the
+    steps done; any exit (the end, an error, Ctrl-C) holds the arm; it stays enabled."""
+    origin, yaw, size = np.asarray(cfg.world_origin_m), cfg.world_yaw_rad, int(policy.image_size)
+    if not arm.dry_run and not at_pose(arm, ready_pose_b(cfg)):
+        raise PiperError(f"the fingertip {np.round(arm.tip()[:3], 3).tolist()} m is not at the ready pose: run "
+                         "`python piper.py ready` (same flags) first")
+    arm.enable()
+    arm.enter_can_control(cfg.speed_pct)
+    target_w = base_to_world(arm.tip(), yaw, origin)  # the held target starts at the measured pose
+    step, next_t = 0, time.monotonic()
     try:
         while max_steps is None or step < max_steps:
             st = arm.state()
-            obs = make_observation(third_cam.read(), wrist_cam.read(), st, int(policy.image_size))
-            action = policy.act(obs, instruction)
-            pose, width = action_to_targets(action, st.ee_pose)
-            sent = arm.move_to_pose(pose, gripper_m=width)
+            obs = {"third": square_resize(third_cam.read(), size), "wrist": square_resize(wrist_cam.read(), size),
+                   "ee_pose": base_to_world(arm.tip(st), yaw, origin).astype(np.float32),
+                   "gripper": np.float32(st.gripper.width_m if st.gripper else 0.0)}
+            target_w, width = step_target(target_w, policy.act(obs, instruction), cfg.rate_hz, cfg.max_speed_m_s,
+                                          cfg.max_rot_speed, cfg.free_rotation)
+            sent = arm.move_to_pose(world_to_base(target_w, yaw, origin), gripper_m=width)
+            target_w = np.r_[base_to_world(sent, yaw, origin)[:3], target_w[3:]]  # a clip sticks, as in the sim
             step += 1
-            if step == 1 or step % int(max(rate_hz, 1)) == 0:
-                echo(f"step {step:5d}  xyz {np.round(sent[:3] * 1e3, 1).tolist()} mm  gripper {width * 1e3:.1f} mm"
-                     f"  clipped {arm.clipped}")
-            next_t += period
-            late = time.monotonic() - next_t
-            if late > period:  # the policy is slower than the control rate: do not try to catch up
-                log.warning("piper: step %d is %.0f ms late; lower --rate", step, late * 1e3)
+            if step == 1 or step % int(cfg.rate_hz) == 0:
+                echo(f"step {step:5d}  tip {np.round(sent[:3] * 1e3, 1).tolist()} mm  gripper {width * 1e3:.0f} mm  "
+                     f"clipped {arm.clipped}{f' (last: {arm.last_clip})' if arm.clipped else ''}")
+            next_t += 1.0 / cfg.rate_hz
+            if time.monotonic() - next_t > 1.0 / cfg.rate_hz:  # slower than the rate: do not catch up
+                log.warning("piper: step %d is late; the policy is slower than --rate", step)
                 next_t = time.monotonic()
             time.sleep(max(0.0, next_t - time.monotonic()))
     finally:
@@ -1927,17 +1367,9 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, ra
     return step
 
 
-# --- Argument parsing and commands
-
-
-def _add_bus_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--can", metavar="IFACE", help="SocketCAN interface, e.g. can0 (Linux)")
-    g.add_argument("--slcan", metavar="PORT", help="slcan serial adapter, e.g. /dev/ttyACM0")
-    g.add_argument("--python-can", metavar="INTERFACE:CHANNEL", help="any python-can bus, e.g. pcan:PCAN_USBBUS1")
-    g.add_argument("--sim", action="store_true", help="a simulated PIPER on an in-memory bus (no hardware)")
-
-
+# =================================================================================================
+# 8. CLI: status, ready, run, estop
+# =================================================================================================
 def open_bus(args) -> tuple[Transport, SimPiper | None]:
     """The transport the flags name, and the simulated arm behind it for --sim."""
     if args.sim:
@@ -1946,67 +1378,108 @@ def open_bus(args) -> tuple[Transport, SimPiper | None]:
     if args.can:
         return SocketCANBus(args.can), None
     if args.slcan:
-        return SlcanBus(args.slcan), None
+        return SlcanBus(args.slcan, open_delay_s=args.slcan_delay), None
     interface, sep, channel = args.python_can.partition(":")
     if not sep:
         raise PiperError("--python-can wants INTERFACE:CHANNEL, e.g. pcan:PCAN_USBBUS1")
     return PythonCanBus(interface, channel), None
 
 
-def cmd_status(args) -> int:
+def limits_and_config(args) -> tuple[SafetyLimits, RunConfig]:
+    """Flags -> validated limits and run config; a real run needs an explicit box above the table."""
+    real = not (args.sim or getattr(args, "dry_run", False))
+    if real and not args.workspace:
+        raise PiperError("a real run needs --workspace XMIN XMAX YMIN YMAX ZMIN ZMAX: the box the fingertip must stay "
+                         "in, base frame, m (README: Real arm)")
+    box = args.workspace or SIM_BOX_B
+    if box[4] < args.table_z:
+        raise PiperError(f"--workspace ZMIN {box[4]} m reaches below the table plane --table-z {args.table_z} m")
+    limits = SafetyLimits(box[0::2], box[1::2], tool_m=args.tool_m, keepout_m=args.keepout_m,
+                          joint_jump_rad=math.radians(args.joint_jump_deg), policy_timeout_s=args.policy_timeout,
+                          gripper_effort_nm=args.gripper_effort)
+    cfg = RunConfig(math.radians(args.world_yaw_deg), (*args.world_xy, args.table_z), tuple(args.ready),
+                    speed_pct=args.speed)
+    return limits, cfg
+
+
+def _with_arm(args, body) -> int:
+    """Open the bus and a PiperArm, run body(arm, limits, cfg), close everything; Ctrl-C or SIGTERM holds, 130."""
+    limits, cfg = limits_and_config(args) if args.command != "status" else (SafetyLimits(), None)
     transport, sim = open_bus(args)
-    arm = PiperArm(transport)
+    arm = PiperArm(transport, limits, dry_run=getattr(args, "dry_run", False))
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill PID` holds, like Ctrl-C
     try:
         arm.connect(timeout_s=args.timeout)
-        deadline = time.monotonic() + DRIVER_INFO_TIMEOUT_S  # the slow driver frames may lag behind
-        while arm.state().ages(time.monotonic())["drivers"] == math.inf and time.monotonic() < deadline:
-            time.sleep(0.01)
-        print(f"PIPER on {transport.name}")
-        print(format_state(arm.state()))
+        return body(arm, cfg) or 0
+    except KeyboardInterrupt:
+        arm.stop()
+        print("interrupted: the arm holds its pose, motors on.")
+        return 130
     finally:
+        signal.signal(signal.SIGTERM, previous)
         arm.close()
         if sim:
             sim.close()
-    return 0
+
+
+def cmd_status(args) -> int:
+    def body(arm, cfg):
+        deadline = time.monotonic() + DRIVER_INFO_TIMEOUT_S  # the slow driver frames may lag behind
+        while arm.state().ages(time.monotonic())["drivers"] == math.inf and time.monotonic() < deadline:
+            time.sleep(0.01)
+        print(f"PIPER on {arm.transport.name}\n{format_state(arm.state(), args.tool_m)}")
+    return _with_arm(args, body)
+
+
+def cmd_ready(args) -> int:
+    def body(arm, cfg):
+        try:
+            go_ready(arm, cfg, speed_m_s=args.ready_speed)
+        finally:
+            arm.stop()
+    return _with_arm(args, body)
+
+
+def cmd_run(args) -> int:
+    if args.steps < 0:
+        raise PiperError(f"--steps must be >= 0 (0: until Ctrl-C), got {args.steps}")
+    policy = load_policy(args.ckpt, args.device)  # before touching the arm: a bad checkpoint fails fast
+    rate = float(args.rate or getattr(policy, "control_hz", 20))
+    if not 0 < rate <= 50:
+        raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (the policy was trained at "
+                         f"{getattr(policy, 'control_hz', 20)} Hz)")
+    if not (0 < args.max_speed <= 0.5 and 0 < args.max_rot_speed <= 2.0):
+        raise PiperError("--max-speed must be in (0, 0.5] m/s and --max-rot-speed in (0, 2] rad/s")
+    cams = []
+    for flag, src in (("--third-cam", args.third_cam), ("--wrist-cam", args.wrist_cam)):
+        if src is None and not (args.sim or args.dry_run):
+            raise PiperError(f"a real run needs {flag} (an index or /dev/v4l/by-id/... path; `v4l2-ctl --list-devices`)")
+        cams.append(BlankCamera() if src in (None, "blank") else
+                    OpenCVCamera(src, args.cam_width, args.cam_height, args.cam_format))
+
+    def body(arm, cfg):
+        cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed, cfg.free_rotation = \
+            rate, args.max_speed, args.max_rot_speed, args.free_rotation
+        print(f"PIPER on {arm.transport.name}{' (dry run: frames are printed, not sent)' if args.dry_run else ''}; "
+              f"{rate:g} Hz, tip <= {args.max_speed} m/s, box {arm.limits.box_min_m}..{arm.limits.box_max_m} m.\n"
+              f"Stop: Ctrl-C here or `kill -INT {os.getpid()}` (holds); `piper.py estop` on SocketCAN (the arm sinks).")
+        steps = run_policy(arm, policy, args.instruction, cams[0], cams[1], cfg, max_steps=args.steps or None)
+        print(f"done after {steps} steps; the arm holds its pose, motors on.")
+    try:
+        return _with_arm(args, body)
+    finally:
+        for cam in cams:
+            cam.close()
 
 
 def cmd_estop(args) -> int:
     transport, sim = open_bus(args)
     try:
         transport.send(encode_estop())
-        print(f"sent quick stop {encode_estop()} on {transport.name}. To move again: support the arm, reset "
-              "(0x150 02: the motors lose power), then enable twice.")
+        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly (damped, not holding): "
+              "support it. Only a reset (0x150 02, the arm drops) or a power cycle clears it.")
     finally:
         transport.close()
-        if sim:
-            sim.close()
-    return 0
-
-
-def cmd_run(args) -> int:
-    lo, hi = (tuple(args.workspace[0::2]), tuple(args.workspace[1::2])) if args.workspace else (None, None)
-    limits = SafetyLimits(max_step_m=args.max_step_m, max_step_rad=math.radians(args.max_step_deg),
-                          policy_timeout_s=args.policy_timeout, gripper_effort_nm=args.gripper_effort,
-                          **({"workspace_min_m": lo, "workspace_max_m": hi} if lo else {}))
-    policy = load_policy(args.ckpt, args.device)  # before touching the arm: a bad checkpoint fails fast
-    third = open_camera(args.third_cam or ("blank" if args.sim else "0"))
-    wrist = open_camera(args.wrist_cam or ("blank" if args.sim else "1"))
-    transport, sim = open_bus(args)
-    arm = PiperArm(transport, limits, dry_run=args.dry_run)
-    try:
-        arm.connect(timeout_s=args.timeout)
-        print(f"PIPER on {transport.name}{' (dry run: frames are printed, not sent)' if args.dry_run else ''}")
-        print(f"workspace {limits.workspace_min_m}..{limits.workspace_max_m} m, step <= {limits.max_step_m} m / "
-              f"{args.max_step_deg:.1f} deg, {args.rate} Hz, speed {args.speed} %. Ctrl-C stops (the arm holds).")
-        steps = run_policy(arm, policy, args.instruction, third, wrist, rate_hz=args.rate,
-                           max_steps=args.steps or None, speed_pct=args.speed)
-        print(f"done after {steps} steps; the arm holds its pose, motors on.")
-    except KeyboardInterrupt:
-        print("Ctrl-C: stopped; the arm holds its pose, motors on.")
-    finally:
-        arm.close()
-        third.close()
-        wrist.close()
         if sim:
             sim.close()
     return 0
@@ -2016,37 +1489,58 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piper.py", description=__doc__.split("\n")[0],
                                      epilog="Try --sim first; add --dry-run on the real arm before the first run.")
     sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("status", help="print the decoded feedback once")
-    _add_bus_args(p)
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for feedback")
-    p.set_defaults(func=cmd_status)
-
-    p = sub.add_parser("run", help="run a trained AC-VLA policy on the arm")
-    _add_bus_args(p)
-    p.add_argument("--ckpt", required=True, help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
-    p.add_argument("--instruction", default="", help="the language instruction given to the policy")
-    p.add_argument("--device", default="cpu", help="torch device for the policy")
-    p.add_argument("--rate", type=float, default=10.0, help="control rate, Hz (one action per step)")
-    p.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: until Ctrl-C)")
-    p.add_argument("--speed", type=float, default=30.0, help="PIPER speed percent, 0..100")
-    p.add_argument("--third-cam", default=None,
-                   help="third-person camera: index, path or 'blank' (default 0; blank with --sim)")
-    p.add_argument("--wrist-cam", default=None,
-                   help="wrist camera: index, path or 'blank' (default 1; blank with --sim)")
-    p.add_argument("--dry-run", action="store_true", help="print the frames instead of sending them")
-    p.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
-                   help="flange workspace box in metres (default 0 0.55 -0.4 0.4 0.1 0.6)")
-    p.add_argument("--max-step-m", type=float, default=0.02, help="largest position step per command, m")
-    p.add_argument("--max-step-deg", type=float, default=math.degrees(0.10), help="largest angle step per command, deg")
-    p.add_argument("--policy-timeout", type=float, default=1.0, help="watchdog: hold if no command for this long, s")
-    p.add_argument("--gripper-effort", type=float, default=1.0, help="gripper effort limit, N*m (0..5)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for feedback")
-    p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("estop", help="send a quick stop (0x150 01)")
-    _add_bus_args(p)
-    p.set_defaults(func=cmd_estop)
+    for name, func, text in (("status", cmd_status, "print the decoded feedback once"),
+                             ("ready", cmd_ready, "move slowly to the ready pose and confirm it"),
+                             ("run", cmd_run, "run a trained AC-VLA policy from the ready pose"),
+                             ("estop", cmd_estop, "send a quick stop (0x150 01): the arm sinks, it does not hold")):
+        p = sub.add_parser(name, help=text, description=text)
+        p.set_defaults(func=func)
+        g = p.add_mutually_exclusive_group(required=True)
+        g.add_argument("--can", metavar="IFACE", help="SocketCAN interface, e.g. can0 (Linux)")
+        g.add_argument("--slcan", metavar="PORT", help="slcan serial adapter, e.g. /dev/ttyACM0")
+        g.add_argument("--python-can", metavar="INTERFACE:CHANNEL", help="any python-can bus, e.g. pcan:PCAN_USBBUS1")
+        g.add_argument("--sim", action="store_true", help="a simulated PIPER on an in-memory bus, at the ready pose")
+        p.add_argument("--slcan-delay", type=float, default=2.0, help="s to wait after opening an slcan port "
+                       "(adapters that reset on open need ~2; a CANable needs 0)")
+        p.add_argument("--timeout", type=float, default=2.0, help="s to wait for feedback")
+        p.add_argument("--tool-m", type=float, default=TOOL_M, help="flange -> fingertip point along the flange z, m")
+        if name not in ("ready", "run"):
+            continue
+        p.add_argument("--dry-run", action="store_true", help="print the frames instead of sending them")
+        p.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
+                       help="fingertip box, base frame, m; required on a real arm (--sim/--dry-run default: "
+                            f"the simulator's {SIM_BOX_B})")
+        p.add_argument("--table-z", type=float, default=0.0, help="table top in the base frame, m (0: the arm "
+                       "stands on the table); the box may not reach below it; also the world frame's z = 0")
+        p.add_argument("--world-yaw-deg", type=float, default=90.0, help="rotation about z from the simulator's world "
+                       "frame to the base frame, deg (90: the camera looks along base -x, at the arm)")
+        p.add_argument("--world-xy", type=float, nargs=2, default=(0.35, 0.0), metavar=("X", "Y"),
+                       help="the world origin (centre of the simulator's table) in the base frame, m")
+        p.add_argument("--ready", type=float, nargs=3, default=SIM_HOME_W, metavar=("X", "Y", "Z"),
+                       help="ready fingertip point, world frame, m; gripper pointing down (default: the demos' start)")
+        p.add_argument("--keepout-m", type=float, default=0.12, help="keep the wrist centre this far from the base axis, m")
+        p.add_argument("--joint-jump-deg", type=float, default=17.0, help="hold when a joint's feedback jumps more "
+                       "than this between frames, deg")
+        p.add_argument("--speed", type=float, default=30.0, help="PIPER speed percent in MOVE P, 0..100")
+        p.add_argument("--policy-timeout", type=float, default=1.0, help="watchdog: hold if no command for this long, s")
+        p.add_argument("--gripper-effort", type=float, default=1.0, help="gripper effort limit, N*m (0..5)")
+        p.add_argument("--ready-speed", type=float, default=0.05, help="fingertip speed of the ready move, m/s")
+        if name != "run":
+            continue
+        p.add_argument("--ckpt", required=True, help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
+        p.add_argument("--instruction", default="", help="the language instruction given to the policy")
+        p.add_argument("--device", default="cpu", help="torch device for the policy")
+        p.add_argument("--rate", type=float, default=None, help="control rate, Hz (default: the checkpoint's, 20)")
+        p.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: until Ctrl-C)")
+        p.add_argument("--max-speed", type=float, default=0.15, help="fingertip speed cap, m/s (at any --rate)")
+        p.add_argument("--max-rot-speed", type=float, default=0.5, help="rotation speed cap, rad/s (--free-rotation)")
+        p.add_argument("--free-rotation", action="store_true", help="apply the policy's rotations (default: the "
+                       "orientation stays at the ready one, as in the demos)")
+        p.add_argument("--third-cam", help="third-person camera: index or device path (required on a real run)")
+        p.add_argument("--wrist-cam", help="wrist camera: index or device path (required on a real run)")
+        p.add_argument("--cam-width", type=int, default=640, help="camera frame width, pixels")
+        p.add_argument("--cam-height", type=int, default=480, help="camera frame height, pixels")
+        p.add_argument("--cam-format", default="MJPG", help="camera FOURCC, e.g. MJPG or YUYV")
     return parser
 
 
@@ -2055,7 +1549,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         return args.func(args)
-    except (PiperError, ValueError) as e:
+    except PiperError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
