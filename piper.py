@@ -48,7 +48,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import errno
-import json
 import logging
 import math
 import os
@@ -57,7 +56,6 @@ import select
 import signal
 import socket
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -92,19 +90,13 @@ SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0
 CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06  # 0x151 B0 / 0x2A1 B0
 MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02  # 0x151 B1 / 0x2A1 B2
 ARM_NORMAL, ARM_ESTOP = 0x00, 0x01  # 0x2A1 B1
-CTRL_MODE_NAMES = {0: "standby", 1: "CAN command control", 2: "teach", 3: "Ethernet", 4: "Wi-Fi",
-                   5: "remote controller", 6: "linkage teach-input (master arm)", 7: "offline trajectory"}
-MOVE_MODE_NAMES = {0: "MOVE P", 1: "MOVE J", 2: "MOVE L", 3: "MOVE C", 4: "MOVE M", 5: "MOVE CPV"}
-ARM_STATUS_NAMES = {
-    0x00: "normal", 0x01: "emergency stop", 0x02: "no IK solution", 0x03: "singularity",
-    0x04: "target beyond limit", 0x05: "joint communication error", 0x06: "joint brake not released",
-    0x07: "collision", 0x08: "over-speed while drag-teaching", 0x09: "joint status error",
-    0x0A: "other error", 0x0B: "teach recording", 0x0C: "teach executing", 0x0D: "teach paused",
-    0x0E: "main-board NTC over-temperature", 0x0F: "brake-resistor NTC over-temperature"}
-GRIPPER_FAULT_BITS = ("low supply voltage", "motor over-temperature", "driver over-current",
-                      "driver over-temperature", "sensor fault", "driver error")  # 0x2A8 B6 bits 0-5
-MOTOR_FAULT_BITS = ("low voltage", "motor over-temperature", "over-current", "driver over-temperature",
-                    "collision protection tripped", "driver error", "", "stall protection tripped")  # 0x26x B5
+CTRL_MODE_NAMES = ("standby", "CAN command control", "teach", "Ethernet", "Wi-Fi", "remote controller",
+                   "linkage teach-input (master arm)", "offline trajectory")  # 0x2A1 B0
+MOVE_MODE_NAMES = ("MOVE P", "MOVE J", "MOVE L", "MOVE C", "MOVE M", "MOVE CPV")  # 0x2A1 B2
+ARM_STATUS_NAMES = ("normal", "emergency stop", "no IK solution", "singularity", "target beyond limit",
+                    "joint communication error", "joint brake not released", "collision", "over-speed while drag-teaching",
+                    "joint status error", "other error", "teach recording", "teach executing", "teach paused",
+                    "main-board NTC over-temperature", "brake-resistor NTC over-temperature")  # 0x2A1 B1
 ENABLED_BIT = 1 << 6  # bit 6 of 0x2A8 B6 and of 0x261-0x266 B5: driver enabled
 
 M_TO_WIRE = 1e6  # metres -> 0.001 mm (positions, gripper width)
@@ -232,8 +224,11 @@ def encode_master_slave(motion_output: bool = True) -> Frame:
 
 # --- arm -> host: the dataclasses, decode(), and the encoders the simulated arm uses to answer
 
-@dataclass(frozen=True)
-class ArmStatus:
+def _name(names: Sequence[str], code: int) -> str:
+    return names[code] if code < len(names) else f"code 0x{code:02X}"
+
+
+class ArmStatus(NamedTuple):
     """0x2A1: what the arm controller is doing."""
     ctrl_mode: int  # 0 standby, 1 CAN command control, ..., 6 linkage teach-input (CTRL_MODE_NAMES)
     arm_status: int  # 0x00 normal, 0x01 e-stop, 0x07 collision, ... (ARM_STATUS_NAMES)
@@ -243,18 +238,11 @@ class ArmStatus:
     trajectory_num: int  # offline-trajectory point index
     err_code: int  # u16: bits 8-13 J1-J6 angle over limit, bits 0-5 J1-J6 communication error
 
-    @property
-    def comm_error_joints(self) -> list[int]:
-        return [j + 1 for j in range(6) if self.err_code >> j & 1]
-
-    @property
-    def angle_limit_joints(self) -> list[int]:
-        return [j + 1 for j in range(6) if self.err_code >> (8 + j) & 1]
-
     def describe(self) -> str:
-        return (f"{CTRL_MODE_NAMES.get(self.ctrl_mode, self.ctrl_mode)}, "
-                f"{ARM_STATUS_NAMES.get(self.arm_status, hex(self.arm_status))}, "
-                f"{MOVE_MODE_NAMES.get(self.mode_feed, self.mode_feed)}, {'moving' if self.motion_status else 'at target'}")
+        comm = [j + 1 for j in range(6) if self.err_code >> j & 1]
+        return (f"{_name(CTRL_MODE_NAMES, self.ctrl_mode)}, {_name(ARM_STATUS_NAMES, self.arm_status)}, "
+                f"{_name(MOVE_MODE_NAMES, self.mode_feed)}, {'moving' if self.motion_status else 'at target'}"
+                + (f", error bits 0x{self.err_code:04X} (comm error J{comm})" if self.err_code else ""))
 
 
 class Part(NamedTuple):
@@ -264,39 +252,21 @@ class Part(NamedTuple):
     values: tuple[float, float]
 
 
-@dataclass(frozen=True)
-class GripperFeedback:
-    """0x2A8: opening (m), effort (N*m, signed in feedback), status bits (bit 6 enabled)."""
+class GripperFeedback(NamedTuple):
+    """0x2A8: opening (m), effort (N*m, signed in feedback), status bits (bit 6 enabled, bits 0-5 faults)."""
     width_m: float
     effort_nm: float
     status_bits: int
 
-    @property
-    def enabled(self) -> bool:
-        return bool(self.status_bits & ENABLED_BIT)
 
-    @property
-    def faults(self) -> list[str]:
-        return [n for b, n in enumerate(GRIPPER_FAULT_BITS) if self.status_bits >> b & 1]
-
-
-@dataclass(frozen=True)
-class MotorLowSpeed:
-    """0x261-0x266: one joint driver's slow feedback."""
+class MotorLowSpeed(NamedTuple):
+    """0x261-0x266: one joint driver's slow feedback; status bit 6 = driver enabled (what EnablePiper reads)."""
     motor: int  # 1..6
     bus_voltage_v: float
     driver_temp_c: float
     motor_temp_c: float
-    status_bits: int  # bit 6 = driver enabled (what the SDK's EnablePiper reads)
+    status_bits: int  # bit 4 collision protection tripped, bit 5 driver error, bit 6 enabled, bit 7 stall
     bus_current_a: float
-
-    @property
-    def enabled(self) -> bool:
-        return bool(self.status_bits & ENABLED_BIT)
-
-    @property
-    def faults(self) -> list[str]:
-        return [n for b, n in enumerate(MOTOR_FAULT_BITS) if n and self.status_bits >> b & 1]
 
 
 def encode_arm_status(s: ArmStatus) -> Frame:
@@ -405,41 +375,25 @@ def unpack_socketcan(raw: bytes) -> Frame | None:
     return Frame(can_id & (CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK), data[:min(dlc, 8)])
 
 
-def _read_can_bitrate(channel: str) -> int | None:
-    """Bitrate from `ip -details -json link show`; None when unknown (no `ip`, vcan)."""
-    try:
-        out = subprocess.run(["ip", "-details", "-json", "link", "show", channel], capture_output=True, text=True,
-                             timeout=2.0)
-        return int(json.loads(out.stdout)[0]["linkinfo"]["info_data"]["bittiming"]["bitrate"])
-    except (OSError, subprocess.TimeoutExpired, ValueError, KeyError, IndexError, TypeError):
-        return None
-
-
-def check_can_interface(channel: str, bitrate: int = PIPER_BITRATE, sysfs_net: str = "/sys/class/net") -> None:
-    """PiperError with the fixing command unless `channel` is a CAN interface, up, at `bitrate`."""
-    path, up_cmd = os.path.join(sysfs_net, channel), f"sudo ip link set {channel} up type can bitrate {bitrate}"
+def check_can_interface(channel: str, sysfs_net: str = "/sys/class/net") -> None:
+    """PiperError with the fixing command unless `channel` is a CAN interface that is up (then check the
+    bitrate yourself: `ip -details link show can0` must say 1000000; a wrong one shows as no frames)."""
+    path, up_cmd = os.path.join(sysfs_net, channel), f"sudo ip link set {channel} up type can bitrate {PIPER_BITRATE}"
     if not os.path.isdir(path):
-        raise PiperError(f"no network interface {channel!r}: plug in the USB-CAN adapter, check `ip link show`, "
-                         f"then `{up_cmd}`")
-    with open(os.path.join(path, "type")) as f:
-        if int(f.read().strip()) != ARPHRD_CAN:
+        raise PiperError(f"no network interface {channel!r}: plug in the USB-CAN adapter, then `{up_cmd}`")
+    with open(os.path.join(path, "type")) as f_type, open(os.path.join(path, "flags")) as f_flags:
+        if int(f_type.read()) != ARPHRD_CAN:
             raise PiperError(f"{channel!r} is not a CAN interface (see `ip link show {channel}`)")
-    with open(os.path.join(path, "flags")) as f:
-        if not int(f.read().strip(), 16) & 0x1:  # IFF_UP
+        if not int(f_flags.read(), 16) & 0x1:  # IFF_UP
             raise PiperError(f"CAN interface {channel!r} is down: `{up_cmd}`")
-    actual = _read_can_bitrate(channel)
-    if actual is not None and actual != bitrate:
-        raise PiperError(f"{channel} runs at {actual} bit/s but the PIPER needs {bitrate}: "
-                         f"`sudo ip link set {channel} down && {up_cmd}`")
 
 
 class SocketCANBus:
     """SocketCAN through socket.AF_CAN (Linux). Several programs may open one interface at once."""
 
-    def __init__(self, channel: str = "can0", bitrate: int = PIPER_BITRATE, check: bool = True):
+    def __init__(self, channel: str = "can0"):
         self.name = f"SocketCAN {channel}"
-        if check:
-            check_can_interface(channel, bitrate)
+        check_can_interface(channel)
         try:
             self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
             self._sock.bind((channel,))
@@ -602,35 +556,30 @@ class MemoryBus:
     """An in-memory CAN bus: a frame one port sends reaches every other port (a sender does not hear
     itself). `log` keeps the last frames as (monotonic time, sender name, frame)."""
 
-    def __init__(self, log_size: int = 20_000):
-        self._ports: list[MemoryPort] = []
-        self._lock = threading.Lock()
-        self.log: deque[tuple[float, str, Frame]] = deque(maxlen=log_size)
+    def __init__(self):
+        self.ports, self.lock, self.log = [], threading.Lock(), deque(maxlen=20_000)
 
     def open(self, name: str = "port") -> MemoryPort:
         port = MemoryPort(self, name)
-        with self._lock:
-            self._ports.append(port)
+        with self.lock:
+            self.ports.append(port)
         return port
-
-    def _deliver(self, sender: MemoryPort, frame: Frame) -> None:
-        with self._lock:
-            t = time.monotonic()
-            self.log.append((t, sender.name, frame))
-            for port in self._ports:
-                if port is not sender and port.queue.qsize() < 10_000:  # a port nobody reads drops frames
-                    port.queue.put_nowait((frame, t))
 
 
 class MemoryPort:
-    """One node's connection to a MemoryBus (a Transport)."""
+    """One node's connection to a MemoryBus (a Transport); a port nobody reads drops frames past 10,000."""
 
     def __init__(self, bus: MemoryBus, name: str):
-        self.name, self._bus, self.queue = f"memory:{name}", bus, queue.Queue()
+        self.name, self.bus, self.queue = f"memory:{name}", bus, queue.Queue(maxsize=10_000)
 
     def send(self, frame: Frame) -> None:
         _check_frame(frame)
-        self._bus._deliver(self, Frame(frame.can_id, bytes(frame.data)))
+        with self.bus.lock:
+            t = time.monotonic()
+            self.bus.log.append((t, self.name, Frame(frame.can_id, bytes(frame.data))))
+            for port in self.bus.ports:
+                if port is not self and not port.queue.full():
+                    port.queue.put_nowait((Frame(frame.can_id, bytes(frame.data)), t))
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
         with contextlib.suppress(queue.Empty):
@@ -638,22 +587,24 @@ class MemoryPort:
         return None
 
     def close(self) -> None:
-        with self._bus._lock:
-            if self in self._bus._ports:
-                self._bus._ports.remove(self)
+        with self.bus.lock:
+            if self in self.bus.ports:
+                self.bus.ports.remove(self)
 
 
 # =================================================================================================
 # 4. Geometry: fingertip point, world frame <-> base frame
 # =================================================================================================
-#            base frame (the arm's, z up)              world frame (the simulator's, z up, table at z = 0)
-#     camera  ->  +y_w                                     tip_b = Rz(yaw) @ tip_w + (x0, y0, table_z)
-#     (front) +-----------------+                          R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)
-#             |  world origin o-|---- x0 ---- [PIPER]      default yaw = 90 deg: world -y (towards the
-#             +-----------------+     +x_b <-----|         camera) is base +x, world +x is base +y;
-#                                                          default origin (x0, y0) = (0.35, 0) m.
-# The fingertip point is the flange + TOOL_M along the flange z axis, as the simulator's ee_pose is the
-# point between the fingertips; every box, speed and step in this file is about that point.
+# tip_b = Rz(yaw) @ tip_w + origin_b;  R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)  (the hand's fingers point
+# along its -z, the flange's tool axis is +z). Top view with the defaults (yaw 90 deg, origin (0.35, 0, 0)):
+#
+#                                  +x_w = +y_b
+#                                      ^
+#   [third camera] ---- +y_w ----->    o world origin -------- 0.35 m -------- (PIPER base, z up)
+#   at y_w = -0.2 m, 0.5 m up      table centre, z_w = 0        +x_b points back at the camera
+#
+# The fingertip point is the flange + tool_m along the flange z axis, as the simulator's ee_pose is the
+# point between the fingertips; every box, speed and lead limit in this file is about that point.
 
 def wrap_angle(a):
     """Angle(s) in rad -> [-pi, pi)."""
@@ -823,13 +774,12 @@ class SimPiper:
 @dataclass
 class SafetyLimits:
     """Limits every command passes through; all about the fingertip point in the base frame."""
-    box_min_m: tuple = SIM_BOX_B[0::2]  # (x, y, z) lower corner of the fingertip box; measure your table (--workspace)
+    box_min_m: tuple = SIM_BOX_B[0::2]  # (x, y, z) lower corner of the fingertip box (--workspace; measure your table)
     box_max_m: tuple = SIM_BOX_B[1::2]  # (x, y, z) upper corner
     tool_m: float = TOOL_M  # flange -> fingertip point, m
-    keepout_m: float = 0.12  # wrist centre at least this far from the base z axis (J1 flips near it), m
+    keepout_m: float = 0.12  # the wrist centre stays this far from the base z axis, where the IK flips J1, m
     max_lead_m: float = 0.03  # a target at most this far from the measured fingertip, m
     max_lead_rad: float = 0.2  # and each angle at most this far from the measured one, rad
-    joint_limits_rad: tuple = JOINT_LIMITS_RAD  # (low, high) J1..J6, checked on feedback before every command
     joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this between two frames
     max_rate_hz: float = 50.0  # motion commands never closer together than 1 / max_rate_hz
     gripper_effort_nm: float = 1.0  # effort limit (0..5 N*m) sent with each gripper command
@@ -839,11 +789,10 @@ class SafetyLimits:
     def __post_init__(self):
         self.box_min_m, self.box_max_m = tuple(map(float, self.box_min_m)), tuple(map(float, self.box_max_m))
         if len(self.box_min_m) != 3 or any(lo >= hi for lo, hi in zip(self.box_min_m, self.box_max_m)):
-            raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max {self.box_max_m} "
-                             "on every axis (--workspace XMIN XMAX YMIN YMAX ZMIN ZMAX)")
-        for name in ("tool_m", "keepout_m", "max_lead_m", "max_lead_rad", "joint_jump_rad", "max_rate_hz",
-                     "feedback_timeout_s", "policy_timeout_s"):
-            if not (getattr(self, name) >= 0 if name in ("tool_m", "keepout_m") else getattr(self, name) > 0):
+            raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max {self.box_max_m}")
+        for name in ("max_lead_m", "max_lead_rad", "joint_jump_rad", "max_rate_hz", "feedback_timeout_s",
+                     "policy_timeout_s", "tool_m", "keepout_m"):
+            if not getattr(self, name) >= (0 if name in ("tool_m", "keepout_m") else 1e-9):
                 raise PiperError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 <= self.gripper_effort_nm <= 5:
             raise PiperError(f"gripper effort must be in [0, 5] N*m, got {self.gripper_effort_nm}")
@@ -853,26 +802,25 @@ def limit_target(target, measured, previous, limits: SafetyLimits) -> tuple[np.n
     """(6,) fingertip pose target (base frame) -> (target to send, notes on what changed). In order: at
     most max_lead from the measured fingertip pose, inside the box; a target whose wrist centre enters
     the keep-out cylinder is replaced by the previous target (SafetyError if there is none)."""
-    t, m = np.asarray(target, dtype=float), np.asarray(measured, dtype=float)
+    t, m = np.array(target, dtype=float).reshape(-1), np.asarray(measured, dtype=float)
     if t.shape != (6,) or not np.all(np.isfinite(t)):
         raise SafetyError(f"pose target must be 6 finite numbers, got {target!r}")
-    notes, step = [], t[:3] - m[:3]
+    notes, step, dang = [], t[:3] - m[:3], wrap_angle(t[3:] - m[3:])
     if np.linalg.norm(step) > limits.max_lead_m:
-        notes.append(f"{np.linalg.norm(step):.3f} m from the measured fingertip (max_lead {limits.max_lead_m})")
+        notes.append(f"lead {np.linalg.norm(step):.3f} m > max_lead {limits.max_lead_m}")
         t[:3] = m[:3] + step * (limits.max_lead_m / np.linalg.norm(step))
-    dang = wrap_angle(t[3:] - m[3:])
     if np.abs(dang).max() > limits.max_lead_rad:
-        notes.append(f"angle {np.abs(dang).max():.2f} rad from the measured one (max_lead {limits.max_lead_rad})")
+        notes.append(f"angle lead {np.abs(dang).max():.2f} rad > max_lead {limits.max_lead_rad}")
         t[3:] = wrap_angle(m[3:] + np.clip(dang, -limits.max_lead_rad, limits.max_lead_rad))
     xyz = np.clip(t[:3], limits.box_min_m, limits.box_max_m)
     if not np.array_equal(xyz, t[:3]):
-        notes.append(f"fingertip {np.round(t[:3], 3).tolist()} m outside the box, clipped")
+        notes.append(f"fingertip {np.round(t[:3], 3).tolist()} m outside the box")
         t[:3] = xyz
     if wrist_radius(t, limits.tool_m) < limits.keepout_m:
         if previous is None:
             raise SafetyError(f"the target puts the wrist within the {limits.keepout_m} m keep-out around the base "
                               "axis, where the arm's IK flips J1")
-        notes.append(f"wrist within the {limits.keepout_m} m keep-out of the base axis, previous target kept")
+        notes.append(f"wrist inside the {limits.keepout_m} m keep-out, previous target kept")
         t = np.array(previous, dtype=float)
     return t, notes
 
@@ -886,13 +834,12 @@ class PiperState:
     ee_pose_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))  # (3,) one per frame
     joints: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (6,) J1..J6 rad
     joints_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))
-    gripper: GripperFeedback | None = None
-    gripper_t: float = -math.inf
-    low_speed: list = field(default_factory=lambda: [None] * 6)  # MotorLowSpeed per motor
+    gripper: GripperFeedback | None = None  # last 0x2A8
+    low_speed: list = field(default_factory=lambda: [None] * 6)  # last MotorLowSpeed per motor
     low_speed_t: np.ndarray = field(default_factory=lambda: np.full(6, -math.inf))
-    joint_jump: str = ""  # set by the reader when a joint's feedback jumped; the arm holds
-    counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign_commands, ...
-    unknown_ids: Counter = field(default_factory=Counter)
+    joint_jump: str = ""  # set by the reader when a joint's feedback jumped; the arm then holds
+    counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign_commands
+    shifted_ids: bool = False  # feedback on 0x2Bx / 0x2Cx: a 0x470 ID offset is set
     last_error: str = ""  # the last transport error the reader saw
 
     def ages(self, now: float) -> dict[str, float]:
@@ -902,7 +849,7 @@ class PiperState:
 
     @property
     def motors_enabled(self) -> list[bool]:
-        return [bool(m and m.enabled) for m in self.low_speed]
+        return [bool(m and m.status_bits & ENABLED_BIT) for m in self.low_speed]
 
 
 @contextlib.contextmanager
@@ -917,18 +864,20 @@ def _ctrl_c_deferred():
         yield
     finally:
         signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
-        if caught and previous != signal.SIG_IGN:
-            previous(signal.SIGINT, None) if callable(previous) else signal.default_int_handler(signal.SIGINT, None)
+        if caught and callable(previous):
+            previous(signal.SIGINT, None)
+        elif caught and previous != signal.SIG_IGN:
+            raise KeyboardInterrupt
 
 
 class PiperArm:
-    """A PIPER behind a Transport, with safety on: connect() starts the reader and watchdog, enable(),
-    enter_can_control() (confirmed from 0x2A1), move_to_pose() per step, stop() to hold, close()."""
+    """A PIPER behind a Transport, safety on: connect() starts the reader and the watchdog; enable();
+    enter_can_control() (confirmed from 0x2A1); move_to_pose() each step; stop() holds; close()."""
 
     def __init__(self, transport: Transport, limits: SafetyLimits | None = None, dry_run: bool = False, echo=print):
         self.transport, self.limits, self.dry_run, self._echo = transport, limits or SafetyLimits(), dry_run, echo
         self.dry_run_frames: list[Frame] = []  # what a dry run would have sent
-        self.clipped, self.last_clip = 0, ""  # commands a limit changed, and why the last one was
+        self.clipped, self.last_clip = 0, ""  # how many commands a limit changed, and why the last one
         self._state, self._state_lock = PiperState(), threading.Lock()
         self._send_lock = threading.RLock()  # one frame group at a time (main thread vs watchdog)
         self._speed_pct, self._target, self.hold_reason = 0, None, None
@@ -948,10 +897,8 @@ class PiperArm:
         while not self._stop.is_set():
             try:
                 got = self.transport.recv(READ_POLL_S)
-            except Exception as e:  # a pulled adapter: count, keep trying; staleness trips the watchdog
-                with self._state_lock:
-                    self._state.counts["transport_errors"] += 1
-                    self._state.last_error = f"{type(e).__name__}: {e}"
+            except Exception as e:  # a pulled adapter: note it, keep trying; staleness trips the watchdog
+                self._state.last_error = f"{type(e).__name__}: {e}"
                 self._stop.wait(READ_POLL_S)
                 continue
             if got is not None:
@@ -971,31 +918,26 @@ class PiperArm:
             except Exception:  # PiperError, and anything unforeseen: the reader must never die
                 st.counts["malformed"] += 1
                 return
-            if msg is None:
-                st.counts["unknown"] += 1
-                st.unknown_ids[frame.can_id] += 1
-                return
-            st.counts["decoded"] += 1
+            st.counts["decoded" if msg else "unknown"] += 1
+            st.shifted_ids |= frame.can_id in SHIFTED_FEEDBACK_IDS
             if isinstance(msg, ArmStatus):
                 st.status, st.status_t = msg, t
             elif isinstance(msg, Part):
                 values, times = (st.ee_pose, st.ee_pose_t) if msg.kind == "ee_pose" else (st.joints, st.joints_t)
-                old, fresh = values[msg.first:msg.first + 2], t - times[msg.first // 2] < 0.1
-                jump = np.abs(wrap_angle(np.subtract(msg.values, old))).max()
-                if msg.kind == "joints" and fresh and jump > self.limits.joint_jump_rad and not st.joint_jump:
-                    st.joint_jump = f"J{msg.first + 1}/J{msg.first + 2} feedback jumped {jump:.2f} rad between frames"
+                jump = np.abs(wrap_angle(np.subtract(msg.values, values[msg.first:msg.first + 2]))).max()
+                if msg.kind == "joints" and t - times[msg.first // 2] < 0.1 and jump > self.limits.joint_jump_rad:
+                    st.joint_jump = st.joint_jump or f"J{msg.first + 1}/J{msg.first + 2} feedback jumped {jump:.2f} rad"
                 values[msg.first:msg.first + 2], times[msg.first // 2] = msg.values, t
             elif isinstance(msg, GripperFeedback):
-                st.gripper, st.gripper_t = msg, t
-            else:
+                st.gripper = msg
+            elif msg:
                 st.low_speed[msg.motor - 1], st.low_speed_t[msg.motor - 1] = msg, t
 
     def connect(self, timeout_s: float = 2.0) -> PiperState:
         """Start the reader and watchdog threads; wait for status, pose and joint feedback."""
-        if not self._threads:
-            for target in (self._reader, self._watchdog):
-                self._threads.append(threading.Thread(target=target, daemon=True))
-                self._threads[-1].start()
+        for target in (self._reader, self._watchdog) if not self._threads else ():
+            self._threads.append(threading.Thread(target=target, daemon=True))
+            self._threads[-1].start()
         deadline = time.monotonic() + timeout_s
         while True:
             st = self.state()
@@ -1003,23 +945,13 @@ class PiperArm:
             if not missing:
                 return st
             if time.monotonic() > deadline:
-                raise PiperError(self._no_feedback_hint(st, missing, timeout_s))
+                hint = ("a 0x470 ID offset is set (feedback on 0x2Bx/0x2Cx)" if st.shifted_ids else
+                        "check the arm's power, the CAN-H/CAN-L wiring and the bitrate (1000000)" if not st.counts[
+                            "frames"] else "a teach-input (master) arm reports no joints")
+                raise PiperError(f"no {', '.join(missing)} feedback on {self.transport.name} within {timeout_s} s "
+                                 f"({st.counts['frames']} frames): {hint}; `cansend can0 470#FC00000000000000` makes "
+                                 f"it a normal motion-output arm. {st.last_error}")
             time.sleep(0.005)
-
-    def _no_feedback_hint(self, st: PiperState, missing: list[str], waited: float) -> str:
-        c, shifted = st.counts, sorted(i for i in st.unknown_ids if i in SHIFTED_FEEDBACK_IDS)
-        msg = (f"no {', '.join(missing)} feedback on {self.transport.name} within {waited:.1f} s ({c['frames']} "
-               f"frames, {c['malformed']} malformed, {c['unknown']} unknown). ")
-        if c["frames"] == 0:
-            msg += (f"Check that the arm is powered on, the CAN-H/CAN-L wiring and the bitrate ({PIPER_BITRATE} "
-                    "bit/s: `ip -details link show can0`).")
-        elif shifted:
-            msg += (f"The arm reports on shifted IDs (0x{shifted[0]:03X}): a 0x470 ID offset is set; send "
-                    "`cansend can0 470#FC00000000000000` and power-cycle the arm.")
-        else:
-            msg += ("A teach-input (master) arm reports no joints, or another device shares the bus: make it a "
-                    "motion-output arm (`cansend can0 470#FC00000000000000`).")
-        return msg + (f" Last transport error: {st.last_error}." if st.last_error else "")
 
     def _send_group(self, frames: list[Frame]) -> None:
         """Send frames back to back: no other group in between, no Ctrl-C in the middle."""
@@ -1039,66 +971,58 @@ class PiperArm:
         ages, s = st.ages(now), st.status
         for key in ("status", "ee_pose", "joints"):
             if ages[key] > self.limits.feedback_timeout_s:
-                raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old, limit "
-                                  f"{self.limits.feedback_timeout_s} s): check the cable and that the arm is on")
+                raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old): check the cable and the arm")
         if st.joint_jump:
-            raise SafetyError(st.joint_jump + " (the arm's IK flipped near the base axis?)")
-        for j, ((lo, hi), q) in enumerate(zip(self.limits.joint_limits_rad, st.joints)):
+            raise SafetyError(st.joint_jump + " between frames (the arm's IK flipped near the base axis?)")
+        for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
             if not lo - 0.02 <= q <= hi + 0.02:  # 0.02 rad of feedback noise: J2 and J3 rest at their limit
                 raise SafetyError(f"J{j + 1} reads {math.degrees(q):.1f} deg, beyond its limit "
                                   f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
-        if s.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT:
-            raise SafetyError("this is a teach-input (master) arm and ignores commands: make it a motion-output arm "
-                              "(`cansend can0 470#FC00000000000000`), then power-cycle it")
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
-            raise SafetyError(f"the arm is under {CTRL_MODE_NAMES.get(s.ctrl_mode, s.ctrl_mode)} control; end it first")
+            raise SafetyError(f"the arm is under {_name(CTRL_MODE_NAMES, s.ctrl_mode)} control and ignores CAN "
+                              "commands; a teach-input arm needs `cansend can0 470#FC00000000000000`")
         if now - self._foreign_t < FOREIGN_COMMAND_WINDOW_S:
             raise SafetyError("another node sends motion commands on this bus (a teach-input arm or another "
                               "program): unplug it or stop it")
-        if s.arm_status != ARM_NORMAL or s.comm_error_joints:
-            raise SafetyError(f"the arm reports '{ARM_STATUS_NAMES.get(s.arm_status, hex(s.arm_status))}'"
-                              f"{f', comm error on J{s.comm_error_joints}' if s.comm_error_joints else ''}; after a "
-                              "quick stop only a reset (0x150 02, THE ARM DROPS: support it) or a power cycle clears it")
+        if s.arm_status != ARM_NORMAL or s.err_code & 0x3F:
+            raise SafetyError(f"the arm reports {s.describe()}; after a quick stop only a reset (0x150 02: THE ARM "
+                              "DROPS, support it) or a power cycle clears it")
         if not self.dry_run and (ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not all(st.motors_enabled)):
             raise SafetyError("the drivers are not all reported enabled: enable() first")
         return st
 
     def enable(self, timeout_s: float = 5.0) -> None:
         """0x471 07 02 every 10 ms until all six drivers report enabled in frames that arrived after we
-        started (the SDK's EnablePiper loop). The gripper is left as it is: it may hold an object."""
+        started (the SDK's EnablePiper loop). The gripper is left alone: it may be holding an object."""
         t0 = time.monotonic()
-        while not self.dry_run:
-            st = self.state()
-            if st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT:
-                raise SafetyError("this is a teach-input (master) arm: make it a motion-output arm first "
-                                  "(`cansend can0 470#FC00000000000000`)")
-            if all(st.low_speed_t > t0) and all(st.motors_enabled):
-                return
-            if time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check the arm's stop "
-                                 "button, its 24 V supply and `python piper.py status`")
+        while True:
             self._send_group([encode_enable(True)])
+            st = self.state()
+            if self.dry_run or (all(st.low_speed_t > t0) and all(st.motors_enabled)):
+                return
+            if st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT or time.monotonic() - t0 > timeout_s:
+                raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check the arm's stop "
+                                 "button, its 24 V supply and `python piper.py status` (a teach-input arm?)")
             time.sleep(ENABLE_RETRY_S)
-        self._send_group([encode_enable(True)])
 
     def enter_can_control(self, speed_pct: float = 30.0, timeout_s: float = 1.0) -> None:
-        """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both (or PiperError)."""
+        """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both, else PiperError."""
         frame, t0 = encode_mode(MOVE_P, speed_pct), time.monotonic()
         self._check_ready()
         while True:
             self._send_group([frame])
+            time.sleep(0.05)
             st = self.state()
             if self.dry_run or (st.status_t > t0 and (st.status.ctrl_mode, st.status.mode_feed) == (CTRL_CAN, MOVE_P)):
                 break
             if time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the arm did not switch to CAN control in MOVE P within {timeout_s} s (it reports "
+                raise PiperError(f"the arm did not confirm CAN control in MOVE P within {timeout_s} s (it reports "
                                  f"{st.status.describe()}): check the teach pendant and `python piper.py status`")
-            time.sleep(0.05)
         self._speed_pct = frame.data[2]
 
     def move_to_pose(self, pose, gripper_m: float | None = None) -> np.ndarray:
-        """Target the fingertip pose (base frame, xyz m, flange rx ry rz rad) and optionally a gripper
-        opening (m). Returns the pose sent after limit_target; waits for the rate limit."""
+        """Target the fingertip pose (base frame: xyz m, flange rx ry rz rad) and optionally a gripper
+        opening (m). Waits for the rate limit; returns the pose sent, after limit_target."""
         time.sleep(max(0.0, self._last_command_t + 1.0 / self.limits.max_rate_hz - time.monotonic()))
         with self._send_lock:
             st = self._check_ready()
@@ -1108,8 +1032,7 @@ class PiperArm:
                 frames.append(encode_gripper(min(max(gripper_m, 0.0), GRIPPER_OPEN_M), self.limits.gripper_effort_nm))
             if notes:
                 self.clipped, self.last_clip = self.clipped + 1, "; ".join(notes)
-                if self.clipped == 1:
-                    log.info("piper: clipped: %s", self.last_clip)
+                log.log(logging.INFO if self.clipped == 1 else logging.DEBUG, "piper: clipped: %s", self.last_clip)
             try:
                 self._send_group(frames)
             finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know a target went out
@@ -1117,7 +1040,7 @@ class PiperArm:
         return target
 
     def _hold(self, reason: str, send_target: bool = True) -> None:
-        """Stop taking targets; with fresh feedback, target the measured pose (the re-anchor) so the arm stops there."""
+        """Take no more targets; with fresh feedback, target the measured pose (re-anchor) so the arm stops there."""
         with self._send_lock:
             if self.hold_reason:
                 return
@@ -1134,10 +1057,10 @@ class PiperArm:
     def _watchdog(self) -> None:
         while not self._stop.wait(WATCHDOG_PERIOD_S):
             try:
-                if not self._armed or self.hold_reason:
-                    continue
                 st, now = self.state(), time.monotonic()
                 stale = max(st.ages(now)[k] for k in ("status", "ee_pose", "joints"))
+                if not self._armed or self.hold_reason:
+                    continue
                 if stale > self.limits.feedback_timeout_s:
                     self._hold(f"watchdog: feedback stale for {stale:.2f} s", send_target=False)
                 elif st.joint_jump:
@@ -1161,21 +1084,18 @@ class PiperArm:
 
 def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
     """Human-readable feedback, as `python piper.py status` prints it."""
-    c, lines = st.counts, []
-    lines.append(f"frames: {c['frames']} ({c['decoded']} decoded, {c['malformed']} malformed, {c['unknown']} unknown, "
-                 f"{c['foreign_commands']} from another commander)")
-    if st.status:
-        lines.append(f"arm:     {st.status.describe()}")
-    lines.append("joints:  " + "  ".join(f"J{j + 1} {math.degrees(v):7.2f}" for j, v in enumerate(st.joints)) + "  deg")
+    c, g = st.counts, st.gripper
+    lines = [f"frames: {c['frames']} ({c['decoded']} decoded, {c['malformed']} malformed, {c['unknown']} unknown, "
+             f"{c['foreign_commands']} from another commander)", f"arm:     {st.status.describe()}",
+             "joints:  " + "  ".join(f"J{j + 1} {math.degrees(v):7.2f}" for j, v in enumerate(st.joints)) + "  deg"]
     for name, p in (("flange", st.ee_pose), ("tip", flange_to_tip(st.ee_pose, tool_m))):
         lines.append(f"{name + ':':8s} x {p[0] * 1e3:7.1f}  y {p[1] * 1e3:7.1f}  z {p[2] * 1e3:7.1f} mm   rx "
                      f"{math.degrees(p[3]):7.2f}  ry {math.degrees(p[4]):7.2f}  rz {math.degrees(p[5]):7.2f} deg")
-    if st.gripper:
-        g = st.gripper
-        lines.append(f"gripper: {g.width_m * 1e3:.1f} mm, {'enabled' if g.enabled else 'disabled'} {g.faults or ''}")
+    if g:
+        lines.append(f"gripper: {g.width_m * 1e3:.1f} mm, status bits 0x{g.status_bits:02X} (0x40 = enabled)")
     if any(st.low_speed):
         lines.append("drivers: " + "  ".join(f"J{j + 1} {'on ' if on else 'off'}" for j, on in enumerate(st.motors_enabled))
-                     + "  " + str({f"J{m.motor}": m.faults for m in st.low_speed if m and m.faults} or ""))
+                     + f"  status bits {[f'0x{m.status_bits:02X}' for m in st.low_speed if m]}")
     return "\n".join(lines)
 
 
@@ -1443,8 +1363,9 @@ def cmd_ready(args) -> int:
 def cmd_run(args) -> int:
     if args.steps < 0:
         raise PiperError(f"--steps must be >= 0 (0: until Ctrl-C), got {args.steps}")
+    limits_and_config(args)  # the box and frame flags first: refused before a checkpoint or camera is opened
     policy = load_policy(args.ckpt, args.device)  # before touching the arm: a bad checkpoint fails fast
-    rate = float(args.rate or getattr(policy, "control_hz", 20))
+    rate = float(getattr(policy, "control_hz", 20) if args.rate is None else args.rate)
     if not 0 < rate <= 50:
         raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (the policy was trained at "
                          f"{getattr(policy, 'control_hz', 20)} Hz)")
