@@ -1248,7 +1248,8 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
                              f"{np.round(arm.tip()[:3], 3).tolist()} m)")
         arm.move_to_pose(goal)  # keeps the watchdog fed while the arm settles
         time.sleep(0.05)
-    echo(f"ready: fingertip at {np.round(arm.tip()[:3] * 1e3, 1).tolist()} mm (base frame), confirmed")
+    echo(f"ready: fingertip at {np.round(arm.tip()[:3] * 1e3, 1).tolist()} mm (base frame), "
+         + ("not confirmed: a dry run moves nothing" if arm.dry_run else "confirmed"))
 
 
 def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cfg: RunConfig,
@@ -1410,10 +1411,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piper.py", description=__doc__.split("\n")[0],
                                      epilog="Try --sim first; add --dry-run on the real arm before the first run.")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, func, text in (("status", cmd_status, "print the decoded feedback once"),
-                             ("ready", cmd_ready, "move slowly to the ready pose and confirm it"),
-                             ("run", cmd_run, "run a trained AC-VLA policy from the ready pose"),
-                             ("estop", cmd_estop, "send a quick stop (0x150 01): the arm sinks, it does not hold")):
+    F = float
+    common = [("--slcan-delay", F, 2.0, "s to wait after opening an slcan port (adapters that reset on open: 2; a CANable: 0)"),
+              ("--timeout", F, 2.0, "s to wait for feedback"),
+              ("--tool-m", F, TOOL_M, "flange -> fingertip point along the flange z axis, m")]
+    arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the box may not reach "
+                                  "below it; the world frame's z = 0"),
+           ("--world-yaw-deg", F, 90.0, "rotation about z from the simulator's world frame to the base frame, deg"),
+           ("--keepout-m", F, 0.12, "keep the wrist centre this far from the base axis, m"),
+           ("--joint-jump-deg", F, 17.0, "hold when a joint's feedback jumps more than this between frames, deg"),
+           ("--speed", F, 30.0, "PIPER speed percent in MOVE P, 0..100"),
+           ("--policy-timeout", F, 1.0, "watchdog: hold if no command for this long, s"),
+           ("--gripper-effort", F, 1.0, "gripper effort limit, N*m (0..5)"),
+           ("--ready-speed", F, 0.05, "fingertip speed of the move to the ready pose, m/s")]
+    run = [("--device", str, "cpu", "torch device for the policy"),
+           ("--instruction", str, "", "the language instruction given to the policy"),
+           ("--rate", F, None, "control rate, Hz (default: the checkpoint's, 20)"),
+           ("--steps", int, 0, "stop after this many steps (0: until Ctrl-C)"),
+           ("--max-speed", F, 0.15, "fingertip speed cap, m/s, at any --rate"),
+           ("--max-rot-speed", F, 0.5, "rotation speed cap with --free-rotation, rad/s"),
+           ("--third-cam", str, None, "third-person camera: index or device path (required on a real run)"),
+           ("--wrist-cam", str, None, "wrist camera: index or device path (required on a real run)"),
+           ("--cam-width", int, 640, "camera frame width, pixels"), ("--cam-height", int, 480, "camera frame height, pixels"),
+           ("--cam-format", str, "MJPG", "camera FOURCC, e.g. MJPG or YUYV")]
+    for name, func, text, flags in (("status", cmd_status, "print the decoded feedback once", common),
+                                    ("ready", cmd_ready, "move slowly to the ready pose and confirm it", common + arm),
+                                    ("run", cmd_run, "run a trained policy from the ready pose", common + arm + run),
+                                    ("estop", cmd_estop, "quick stop (0x150 01): the arm sinks, it does not hold", common)):
         p = sub.add_parser(name, help=text, description=text)
         p.set_defaults(func=func)
         g = p.add_mutually_exclusive_group(required=True)
@@ -1421,47 +1445,21 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--slcan", metavar="PORT", help="slcan serial adapter, e.g. /dev/ttyACM0")
         g.add_argument("--python-can", metavar="INTERFACE:CHANNEL", help="any python-can bus, e.g. pcan:PCAN_USBBUS1")
         g.add_argument("--sim", action="store_true", help="a simulated PIPER on an in-memory bus, at the ready pose")
-        p.add_argument("--slcan-delay", type=float, default=2.0, help="s to wait after opening an slcan port "
-                       "(adapters that reset on open need ~2; a CANable needs 0)")
-        p.add_argument("--timeout", type=float, default=2.0, help="s to wait for feedback")
-        p.add_argument("--tool-m", type=float, default=TOOL_M, help="flange -> fingertip point along the flange z, m")
-        if name not in ("ready", "run"):
+        for flag, kind, default, help_text in flags:
+            p.add_argument(flag, type=kind, default=default, help=help_text)
+        if flags is common:
             continue
         p.add_argument("--dry-run", action="store_true", help="print the frames instead of sending them")
-        p.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
-                       help="fingertip box, base frame, m; required on a real arm (--sim/--dry-run default: "
-                            f"the simulator's {SIM_BOX_B})")
-        p.add_argument("--table-z", type=float, default=0.0, help="table top in the base frame, m (0: the arm "
-                       "stands on the table); the box may not reach below it; also the world frame's z = 0")
-        p.add_argument("--world-yaw-deg", type=float, default=90.0, help="rotation about z from the simulator's world "
-                       "frame to the base frame, deg (90: the camera looks along base -x, at the arm)")
-        p.add_argument("--world-xy", type=float, nargs=2, default=(0.35, 0.0), metavar=("X", "Y"),
-                       help="the world origin (centre of the simulator's table) in the base frame, m")
-        p.add_argument("--ready", type=float, nargs=3, default=SIM_HOME_W, metavar=("X", "Y", "Z"),
-                       help="ready fingertip point, world frame, m; gripper pointing down (default: the demos' start)")
-        p.add_argument("--keepout-m", type=float, default=0.12, help="keep the wrist centre this far from the base axis, m")
-        p.add_argument("--joint-jump-deg", type=float, default=17.0, help="hold when a joint's feedback jumps more "
-                       "than this between frames, deg")
-        p.add_argument("--speed", type=float, default=30.0, help="PIPER speed percent in MOVE P, 0..100")
-        p.add_argument("--policy-timeout", type=float, default=1.0, help="watchdog: hold if no command for this long, s")
-        p.add_argument("--gripper-effort", type=float, default=1.0, help="gripper effort limit, N*m (0..5)")
-        p.add_argument("--ready-speed", type=float, default=0.05, help="fingertip speed of the ready move, m/s")
-        if name != "run":
-            continue
-        p.add_argument("--ckpt", required=True, help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
-        p.add_argument("--instruction", default="", help="the language instruction given to the policy")
-        p.add_argument("--device", default="cpu", help="torch device for the policy")
-        p.add_argument("--rate", type=float, default=None, help="control rate, Hz (default: the checkpoint's, 20)")
-        p.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: until Ctrl-C)")
-        p.add_argument("--max-speed", type=float, default=0.15, help="fingertip speed cap, m/s (at any --rate)")
-        p.add_argument("--max-rot-speed", type=float, default=0.5, help="rotation speed cap, rad/s (--free-rotation)")
-        p.add_argument("--free-rotation", action="store_true", help="apply the policy's rotations (default: the "
-                       "orientation stays at the ready one, as in the demos)")
-        p.add_argument("--third-cam", help="third-person camera: index or device path (required on a real run)")
-        p.add_argument("--wrist-cam", help="wrist camera: index or device path (required on a real run)")
-        p.add_argument("--cam-width", type=int, default=640, help="camera frame width, pixels")
-        p.add_argument("--cam-height", type=int, default=480, help="camera frame height, pixels")
-        p.add_argument("--cam-format", default="MJPG", help="camera FOURCC, e.g. MJPG or YUYV")
+        p.add_argument("--workspace", type=F, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
+                       help=f"fingertip box, base frame, m; required on a real arm (else {SIM_BOX_B})")
+        p.add_argument("--world-xy", type=F, nargs=2, default=(0.35, 0.0), metavar=("X", "Y"),
+                       help="the world origin (the simulator's table centre) in the base frame, m")
+        p.add_argument("--ready", type=F, nargs=3, default=SIM_HOME_W, metavar=("X", "Y", "Z"),
+                       help="ready fingertip point, world frame, m, gripper down (default: the demos' start)")
+        if name == "run":
+            p.add_argument("--ckpt", required=True, help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
+            p.add_argument("--free-rotation", action="store_true", help="apply the policy's rotations (default: the "
+                           "ready orientation is kept, as in the demos)")
     return parser
 
 
