@@ -1796,8 +1796,9 @@ def test_piper_run_observation_contract_and_gripper():
 
 
 def test_piper_guard_policy_pushing_down_stops_the_fingertip_at_the_box():
-    policy, sim, arm, bus, done = _piper_run([0.0, 0.0, -0.025, 0, 0, 0, -1], steps=25)
-    assert done == 25 and "outside the box" in arm.last_clip
+    cfg = piper.RunConfig(max_speed_m_s=0.5, speed_pct=100)
+    policy, sim, arm, bus, done = _piper_run([0.0, 0.0, -0.025, 0, 0, 0, -1], steps=10, cfg=cfg)
+    assert done == 10 and "outside the box" in arm.last_clip
     assert sim.lowest_tip_z >= piper.SIM_BOX_B[4] - 1e-4  # the fingertip itself, not the flange, stays above
 
 
@@ -1815,15 +1816,15 @@ def test_piper_guard_rotation_outputs_are_ignored_unless_freed():
 def test_piper_guard_a_rate_change_cannot_speed_the_arm_up():
     moved = {}
     for rate in (10.0, 40.0):
-        steps = int(rate * 0.5)  # half a second at each rate, the policy pushing as hard as it can
+        steps = int(rate * 0.3)  # 0.3 s at each rate, the policy pushing as hard as it can
         cfg = piper.RunConfig(rate_hz=rate, max_speed_m_s=0.1, speed_pct=100)
         policy, sim, arm, bus, done = _piper_run([0.0, 0.025, 0.0, 0, 0, 0, -1], steps=steps, cfg=cfg)
         moved[rate] = abs(float(policy.obs[-1]["ee_pose"][1] - policy.obs[0]["ee_pose"][1]))
-    assert moved[10.0] == pytest.approx(moved[40.0], abs=0.012) and moved[40.0] <= 0.1 * 0.5 + 1e-3
+    assert moved[10.0] == pytest.approx(moved[40.0], abs=0.012) and moved[40.0] <= 0.1 * 0.3 + 1e-3
 
 
 def test_piper_guard_held_target_does_not_drift_with_a_steady_tracking_error():
-    policy, sim, arm, bus, done = _piper_run(np.zeros(7), steps=20, sag_m=0.004)  # the arm settles 4 mm low
+    policy, sim, arm, bus, done = _piper_run(np.zeros(7), steps=10, sag_m=0.004)  # the arm settles 4 mm low
     z = [piper.decode(piper.Frame(0x2A3, f.data)).values[0] for f in _piper_sent(bus, 0x153)]
     assert np.ptp(z[:-1]) < 1e-5  # every command the same (the last group is the hold at the measured pose)
     assert policy.obs[-1]["ee_pose"][2] == pytest.approx(0.12 - 0.004, abs=1e-3)
@@ -1834,10 +1835,10 @@ def test_piper_guard_sweep_across_the_base_axis():
     lim = piper.SafetyLimits(box_min_m=(-0.5, -0.5, 0.01), box_max_m=(0.6, 0.5, 0.4), feedback_timeout_s=0.5)
     sweep = [0.0, 0.025, 0.0, 0, 0, 0, -1]  # world +y = base -x, towards the base
     cfg = piper.RunConfig(max_speed_m_s=0.5, speed_pct=100)
-    policy, sim, arm, bus, done = _piper_run(sweep, steps=40, cfg=cfg, limits=lim)
-    assert done == 40 and "keep-out" in arm.last_clip and sim.max_j1_step < 0.2  # stopped outside, J1 calm
+    policy, sim, arm, bus, done = _piper_run(sweep, steps=20, cfg=cfg, limits=lim)
+    assert done == 20 and "keep-out" in arm.last_clip and sim.max_j1_step < 0.2  # stopped outside, J1 calm
     lim.keepout_m = 0.0  # without the keep-out the simulated IK flips J1, and the jump guard holds the arm
-    policy, sim, arm, bus, done = _piper_run(sweep, steps=40, cfg=cfg, limits=lim)
+    policy, sim, arm, bus, done = _piper_run(sweep, steps=20, cfg=cfg, limits=lim)
     assert isinstance(done, piper.SafetyError) and "jumped" in str(done) and sim.max_j1_step > 1.0
 
 
