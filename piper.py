@@ -36,11 +36,9 @@ Units: metres, radians, N*m, seconds (time.monotonic()). The wire uses 0.001 mm,
 0.001 N*m in big-endian int32/int16 fields; an out-of-range value is an error, never a silent wrap.
 Poses are (x, y, z, rx, ry, rz) with R = Rz(rz) @ Ry(ry) @ Rx(rx), in the simulator and on the arm.
 
-Stopping. Ctrl-C (or `kill -INT PID`) holds: the measured pose becomes the target, motors stay on,
-exit code 130. A quick stop (0x150 01, `estop`) does NOT hold: the arm sinks slowly under damping
-(SDK demo README; piper_sdk issue 66), so support it. SocketCAN lets `estop` run beside `run`; an
-slcan port belongs to one program, so there stop `run` itself (Ctrl-C or kill -INT). "Resume"
-(0x150 02) removes motor power and drops the arm: this file never sends it.
+Stopping (README "Stopping"): Ctrl-C or `kill -INT PID` holds the measured pose, motors on, exit 130.
+A quick stop (`estop`, 0x150 01) does NOT hold: the arm sinks slowly under damping (SDK demo README;
+piper_sdk issue 66). "Resume" (0x150 02) removes motor power and drops the arm: never sent here.
 """
 
 from __future__ import annotations
@@ -179,14 +177,15 @@ def encode_mode(move_mode: int, speed_pct: float) -> Frame:
     return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, 0, 0, 0, 0, 0]))
 
 
-def encode_end_pose(x: float, y: float, z: float, rx: float, ry: float, rz: float) -> list[Frame]:
-    """0x152-0x154: flange target (m, rad), acted on in MOVE P / MOVE L; always all three, in order."""
-    return _pair_frames(ID_END_POSE, (x, y, z, rx, ry, rz), POSE_SCALES, _POSE_LIMITS, "x y z rx ry rz")
+def encode_end_pose(pose: Sequence[float], ids: Sequence[int] = ID_END_POSE) -> list[Frame]:
+    """0x152-0x154: flange target (x y z m, rx ry rz rad), acted on in MOVE P / MOVE L; always all
+    three, in order. ids=ID_END_POSE_FB gives the arm's feedback 0x2A2-0x2A4, which has the same layout."""
+    return _pair_frames(ids, pose, POSE_SCALES, _POSE_LIMITS, "x y z rx ry rz")
 
 
-def encode_joints(q: Sequence[float]) -> list[Frame]:
-    """0x155-0x157: joint target J1..J6 (rad), acted on in MOVE J."""
-    return _pair_frames(ID_JOINTS, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
+def encode_joints(q: Sequence[float], ids: Sequence[int] = ID_JOINTS) -> list[Frame]:
+    """0x155-0x157: joint target J1..J6 (rad), acted on in MOVE J (ids=ID_JOINTS_FB: feedback 0x2A5-0x2A7)."""
+    return _pair_frames(ids, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
 
 
 def encode_gripper(width_m: float, effort_nm: float, enable: bool = True, clear_error: bool = False) -> Frame:
@@ -272,14 +271,6 @@ class MotorLowSpeed(NamedTuple):
 def encode_arm_status(s: ArmStatus) -> Frame:
     return Frame(ID_ARM_STATUS, struct.pack(">6BH", s.ctrl_mode, s.arm_status, s.mode_feed, s.teach_status,
                                             s.motion_status, s.trajectory_num, s.err_code))
-
-
-def encode_end_pose_feedback(pose: Sequence[float]) -> list[Frame]:
-    return _pair_frames(ID_END_POSE_FB, pose, POSE_SCALES, _POSE_LIMITS, "x y z rx ry rz")
-
-
-def encode_joint_feedback(q: Sequence[float]) -> list[Frame]:
-    return _pair_frames(ID_JOINTS_FB, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
 
 
 def encode_gripper_feedback(width_m: float, effort_nm: float, status_bits: int) -> Frame:
@@ -760,7 +751,7 @@ class SimPiper:
         ctrl = CTRL_LINKAGE_TEACH_INPUT if self.teach_input else self.ctrl_mode
         moving = self.target is not None and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4
         frames = [encode_arm_status(ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)),
-                  *encode_end_pose_feedback(self.pose), *encode_joint_feedback(self.q),
+                  *encode_end_pose(self.pose, ID_END_POSE_FB), *encode_joints(self.q, ID_JOINTS_FB),
                   encode_gripper_feedback(self.gripper_m, 0.0, ENABLED_BIT if self.gripper_enabled else 0)]
         if drivers:
             bits = ENABLED_BIT if self.enabled else 0
@@ -1027,7 +1018,7 @@ class PiperArm:
         with self._send_lock:
             st = self._check_ready()
             target, notes = limit_target(pose, self.tip(st), self._target, self.limits)
-            frames = [encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(*tip_to_flange(target, self.limits.tool_m))]
+            frames = [encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(tip_to_flange(target, self.limits.tool_m))]
             if gripper_m is not None:
                 frames.append(encode_gripper(min(max(gripper_m, 0.0), GRIPPER_OPEN_M), self.limits.gripper_effort_nm))
             if notes:
@@ -1050,7 +1041,7 @@ class PiperArm:
             fresh = max(st.ages(time.monotonic())[k] for k in ("status", "ee_pose")) <= self.limits.feedback_timeout_s
             if send_target and fresh and self._target is not None and st.status.arm_status == ARM_NORMAL:
                 try:
-                    self._send_group([encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(*st.ee_pose)])
+                    self._send_group([encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(st.ee_pose)])
                 except Exception as e:
                     log.error("piper: could not send the hold target: %s", e)
 

@@ -1366,7 +1366,7 @@ def _piper_sent(bus, can_id):
 
 def test_piper_end_pose_vector():
     # X=150.5 mm, Y=-20 mm, Z=300 mm, RX=180 deg, RY=0, RZ=-90.25 deg
-    frames = piper.encode_end_pose(0.1505, -0.020, 0.300, math.pi, 0.0, math.radians(-90.25))
+    frames = piper.encode_end_pose([0.1505, -0.020, 0.300, math.pi, 0.0, math.radians(-90.25)])
     assert _piper_hex(frames) == [(0x152, "00024be4ffffb1e0"), (0x153, "000493e00002bf20"),
                                   (0x154, "00000000fffe9f76")]
 
@@ -1414,14 +1414,14 @@ def test_piper_decode_feedback_vectors():
 def test_piper_feedback_round_trip():
     pose = (0.1234567, -0.2, 0.31, 3.0, -1.2, 0.5)
     half_lsb = [0.5e-6] * 3 + [0.5 / piper.RAD_TO_WIRE] * 3  # rounding error bound: 0.0005 mm, 0.0005 deg
-    for p in map(piper.decode, piper.encode_end_pose_feedback(pose)):
+    for p in map(piper.decode, piper.encode_end_pose(pose, piper.ID_END_POSE_FB)):
         for k in range(2):
             assert abs(p.values[k] - pose[p.first + k]) <= half_lsb[p.first + k] + 1e-12
     q = (0.1, 1.5, -2.0, 0.3, -1.0, 2.0)
-    for j in map(piper.decode, piper.encode_joint_feedback(q)):
+    for j in map(piper.decode, piper.encode_joints(q, piper.ID_JOINTS_FB)):
         assert j.kind == "joints" and np.abs(np.subtract(j.values, q[j.first:j.first + 2])).max() <= 0.5 / piper.RAD_TO_WIRE
     # the command frames share the feedback layout (the simulated arm reads them so)
-    assert [f.data for f in piper.encode_end_pose(*pose)] == [f.data for f in piper.encode_end_pose_feedback(pose)]
+    assert [f.data for f in piper.encode_end_pose(pose)] == [f.data for f in piper.encode_end_pose(pose, piper.ID_END_POSE_FB)]
     status = piper.ArmStatus(1, 0, 2, 0, 1, 7, 0x2101)
     assert piper.decode(piper.encode_arm_status(status)) == status
     assert piper.decode(piper.encode_gripper_feedback(0.0421, -0.75, 0x40)) == piper.GripperFeedback(0.0421, -0.75, 0x40)
@@ -1431,11 +1431,11 @@ def test_piper_feedback_round_trip():
 
 def test_piper_rounding_and_range_errors():
     # explicit rounding to the nearest 0.001 mm / 0.001 deg, not truncation
-    assert piper.encode_end_pose(0.0000006, 0.0000004, 0, 0, 0, 0)[0].data.hex() == "0000000100000000"
+    assert piper.encode_end_pose([0.0000006, 0.0000004, 0, 0, 0, 0])[0].data.hex() == "0000000100000000"
     assert piper.encode_joints(np.radians([0.0006, -0.0006, 0, 0, 0, 0]))[0].data.hex() == "00000001ffffffff"
-    bad = [lambda: piper.encode_end_pose(1.5, 0, 0, 0, 0, 0),  # beyond 1 m
-           lambda: piper.encode_end_pose(0, 0, 0, math.radians(362), 0, 0),
-           lambda: piper.encode_end_pose(float("nan"), 0, 0, 0, 0, 0),
+    bad = [lambda: piper.encode_end_pose([1.5, 0, 0, 0, 0, 0]),  # beyond 1 m
+           lambda: piper.encode_end_pose([0, 0, 0, math.radians(362), 0, 0]),
+           lambda: piper.encode_end_pose([float("nan"), 0, 0, 0, 0, 0]),
            lambda: piper.encode_joints([7.0, 0, 0, 0, 0, 0]),  # more than a turn
            lambda: piper.encode_joints([0, 0, 0, 0, 0]),  # five values
            lambda: piper.encode_gripper(-0.001, 1.0),
