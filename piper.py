@@ -407,9 +407,9 @@ class SocketCANBus:
         frame = unpack_socketcan(self._sock.recv(_CAN_FRAME.size))
         try:
             import fcntl  # Unix only, like SocketCAN
-            sec, usec = struct.unpack("@ll", fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(16)))
-            t = _wall_to_monotonic(sec + usec * 1e-6)
-        except OSError:
+            sec, usec = struct.unpack("@ll", fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(struct.calcsize("@ll"))))
+            t = _wall_to_monotonic(sec + usec * 1e-6)  # struct timeval: two C longs
+        except (OSError, struct.error):
             t = time.monotonic()
         return (frame, t) if frame else None
 
