@@ -704,7 +704,9 @@ def load_demo(path: str | Path) -> dict:
         raise DemoFileError(f"{path}: no such demo file") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
         raise DemoFileError(f"{path}: corrupted or truncated demo file ({e}); delete it and "
-                            f"regenerate with `python sim_tasks.py demos`") from None
+                            f"{path.parent}/index.json, then rerun the command that made the "
+                            f"folder (acvla.py train, or sim_tasks.py demos with the same --out, "
+                            f"--size, --episodes, --seed): only missing demos are made") from None
     T = len(ep["actions"])
     for k in DEMO_KEYS:
         if len(ep[k]) != T:
@@ -994,29 +996,34 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
 # ----------------------------------------------------------------------------------------------
 # CLI
 # ----------------------------------------------------------------------------------------------
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim_tasks.py", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("list", help="tasks by suite")
-    s.add_argument("--json", action="store_true")
-    s = sub.add_parser("demos", help="generate scripted expert demos")
-    s.add_argument("--out", required=True)
+    s.add_argument("--json", action="store_true", help="print the task table as JSON")
+    s = sub.add_parser("demos", help="generate scripted expert demos (resumable)")
+    s.add_argument("--out", required=True, help="demo folder (index.json + one .npz per episode)")
     s.add_argument("--suites", default="train", help="comma list, or all / train / ood")
-    s.add_argument("--episodes", type=int, default=20, help="per task")
+    s.add_argument("--episodes", type=int, default=20, help="demos per task")
     s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seeds the episodes' layouts and kicks")
     s.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE,
                    help="m, DART perturbation of the executed motion (0 = clean demos)")
     s = sub.add_parser("render", help="save both camera views of a task as PNG")
-    s.add_argument("--task", default="goal/0")
-    s.add_argument("--out", default="scene.png")
-    s.add_argument("--size", type=int, default=128)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--task", default="goal/0", help="task id, e.g. goal/0 (see list)")
+    s.add_argument("--out", default="scene.png", help="PNG path")
+    s.add_argument("--size", type=int, default=128, help="image size (px)")
+    s.add_argument("--seed", type=int, default=0, help="episode seed (layout jitter)")
     s = sub.add_parser("bench", help="env steps/s and expert success")
     s.add_argument("--episodes", type=int, default=50, help="expert episodes per task")
-    s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE)
-    s.add_argument("--suites", default="all")
-    s.add_argument("--json", help="also write the figures here")
+    s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
+    s.add_argument("--suites", default="all", help="comma list, or all / train / ood")
+    s.add_argument("--json", help="also write the figures to this JSON file")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     try:
         if args.cmd == "list":

@@ -516,6 +516,12 @@ _DATA_RULE_TABLE = [
     ("stack the black bowl at the front on the black bowl in the middle",
      ["pick up the black bowl at the front",
       "place it on the black bowl in the middle"]),
+    ("put the red cube in the bowl put the blue cylinder on the plate",     # run-on sentences
+     ["pick up the red cube", "place it in the bowl", "pick up the blue cylinder",
+      "place it on the plate"]),
+    ("pick up the plate and place it in the tray pick up the blue cylinder and place it in "
+     "the bowl", ["pick up the plate", "place it in the tray", "pick up the blue cylinder",
+                  "place it in the bowl"]),
 ]
 
 
@@ -1221,6 +1227,89 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
     r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(tmp_path / "nope.pt")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "no checkpoint at" in r.stderr and "Traceback" not in r.stderr
+
+
+def _readme_commands() -> list[list[str]]:
+    """Every `python X.py ...` / `torchrun ... X.py ...` line of README's code blocks, as argv."""
+    import shlex
+    out = []
+    text = (Path(__file__).parent / "README.md").read_text().replace("\\\n", " ")
+    for line in text.splitlines():
+        if not line.startswith("    "):                       # code blocks are indented
+            continue
+        line = line.strip().split("  #")[0]
+        for part in line.split("&&"):
+            words = shlex.split(part.strip())
+            py = [i for i, w in enumerate(words) if w.endswith(".py")]
+            if words and words[0] in ("python", "torchrun") and py:
+                out.append(words[py[0]:])
+    return out
+
+
+def test_cli_every_readme_command_parses():
+    parsers = {"acvla.py": acvla.build_parser, "sim_tasks.py": sim_tasks.build_parser,
+               "piper.py": piper.build_parser}
+    commands = [c for c in _readme_commands() if c[0] in parsers]
+    assert {c[0] for c in commands} == set(parsers) and len(commands) >= 20
+    for words in commands:
+        try:
+            parsers[words[0]]().parse_args(words[1:])
+        except SystemExit:
+            pytest.fail(f"README command does not parse: {' '.join(words)}")
+
+
+def test_cli_every_flag_has_help():
+    import argparse
+    n = 0
+    for make in (acvla.build_parser, sim_tasks.build_parser, piper.build_parser):
+        sub = next(a for a in make()._actions if isinstance(a, argparse._SubParsersAction))
+        for name, parser in sub.choices.items():
+            n += 1
+            for action in parser._actions:
+                if action.dest != "help":
+                    assert action.help and action.help.strip(), f"{name} {action.option_strings}"
+    assert n >= 12                                            # every subcommand was looked at
+
+
+def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, capsys):
+    ckpt = str(acvla.train(_train_cfg(_train_demos, tmp_path / "run"), log=lambda *a, **k: None))
+    bad = [(["eval", "--ckpt", ckpt, "--episodes", "0"], "--episodes 0"),
+           (["eval", "--ckpt", ckpt, "--seeds", "abc"], "--seeds 'abc'"),
+           (["eval", "--ckpt", ckpt, "--suites", ""], "--suites ''"),
+           (["eval", "--ckpt", ckpt, "--out", str(tmp_path / "missing" / "x.json")], "--out"),
+           (["eval", "--ckpt", ckpt, "--device", "nonsense"], "--device nonsense"),
+           (["train", "--steps", "0"], "--steps 0"), (["train", "--sub-ratio", "2"], "--sub-ratio")]
+    if not torch.cuda.is_available():
+        bad.append((["eval", "--ckpt", ckpt, "--device", "cuda"], "no CUDA"))
+    for argv, says in bad:
+        t0 = time.time()
+        assert acvla.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1 and says in err, (argv, err)
+        assert time.time() - t0 < 5, argv                       # refused before any rollout
+    # a second run into the same folder moves the first one aside, said aloud
+    logs = []
+    acvla.train(_train_cfg(_train_demos, tmp_path / "run"), log=logs.append)
+    old = [p for p in (tmp_path / "run").iterdir() if p.name.startswith("old-")]
+    assert len(old) == 1 and (old[0] / "checkpoint.pt").exists()
+    assert any("held an earlier run" in str(line) for line in logs)
+
+
+def test_cli_ctrl_c_in_training_saves_and_says_how_to_resume(_train_demos, tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "acvla.py", "train", "--tiny", "--demos",
+                          str(_train_demos), "--steps", "100000", "--log-every", "5", "--out",
+                          str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (p.stdout.readline() or "step").startswith("step"):
+        pass                                                  # the first progress line
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stderr[-2000:]
+    assert "--resume to continue" in stdout and "Traceback" not in stderr
+    step = acvla.load_checkpoint(out / "checkpoint.pt")["step"]
+    assert step >= 5 and f"interrupted at step {step}" in stdout
 
 
 def test_ddp_two_cpu_processes(_train_demos, tmp_path):
