@@ -1689,6 +1689,11 @@ def pick_device(name: str = "auto") -> torch.device:
     return device
 
 
+def update_ema(ema: list[torch.Tensor], params: list[torch.Tensor], decay: float) -> None:
+    """ema <- ema + (1 - decay) * (p - ema), for all tensors in one call."""
+    torch._foreach_lerp_(ema, params, 1 - decay)
+
+
 def lr_at(step: int, lr: float, warmup: int, steps: int) -> float:
     """Linear warm-up to lr, then cosine decay to lr / 10 at `steps`."""
     if step < warmup:
@@ -1960,6 +1965,10 @@ class Policy:
             for j, c in zip(empty, chunks):
                 self.queues[episodes[j]] = list(c[:self.exec_steps])
         return np.stack([self.queues[e].pop(0) for e in episodes])
+
+    def needs_images(self, episode: int) -> bool:
+        """True when the episode's next action starts a new chunk, the only time images are read."""
+        return not self.queues[episode]
 
     def act(self, obs: dict, instruction: str) -> np.ndarray:
         """One observation dict -> one action (7,): the call a robot loop makes (piper.py)."""
@@ -2506,13 +2515,14 @@ def random_model_batch(cfg: PolicyConfig, B: int, g: torch.Generator, L: int = 1
                 mask_wrist=torch.rand(B, generator=g) < 0.3)
 
 
-def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20) -> dict:
+def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20, plain: bool = False) -> dict:
     """Medians on random inputs: ms per action chunk (sample_actions, batch 1, K Euler steps) and
-    training samples/s (loss, backward, AdamW step). Run it alone: other jobs on the same cores
-    inflate both a lot."""
+    training samples/s (loss, backward, clip, optimiser, EMA: train()'s step, or with plain the
+    textbook PyTorch one). Run it alone: other jobs on the same cores inflate both a lot."""
     g = torch.Generator().manual_seed(0)
     model = VLAPolicy(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=not plain)
+    ema = [p.detach().clone() for p in model.parameters()]
     one, data = random_model_batch(cfg, 1, g), random_model_batch(cfg, batch, g)
     lat, step = [], []
     for _ in range(5 + 5 * iters):  # the first 5 warm up allocator and kernels
@@ -2525,11 +2535,97 @@ def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20) -> dict:
         loss = model(data, g)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=not plain)
         opt.step()
+        with torch.no_grad():
+            if plain:
+                for e, p in zip(ema, model.parameters()):
+                    e.lerp_(p, 1e-3)
+            else:
+                update_ema(ema, list(model.parameters()), 0.999)
         step.append(time.perf_counter() - t0)
     return dict(params=sum(p.numel() for p in model.parameters()),
                 ms_per_chunk=1e3 * float(np.median(lat[5:])),
                 train_samples_per_s=batch / float(np.median(step[3:])))
+
+
+def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> dict[str, float]:
+    """Where a training step of train() goes, ms per step (medians): collate and model_inputs on
+    a synthetic dataset of the default's size, each part of the forward pass (timed by module
+    hooks), backward, gradient clipping, optimiser, EMA."""
+    rng, S, M = np.random.default_rng(0), cfg.image_size, 22000
+    ds = DemoDataset(rng.integers(0, 256, (M, S, S, 3), np.uint8),
+                     rng.integers(0, 256, (M, S, S, 3), np.uint8),
+                     rng.normal(size=(M, 7)).astype(np.float32),
+                     rng.normal(size=(M, 7)).astype(np.float32), np.zeros(M, bool),
+                     np.array([[0, M]]), np.stack([np.arange(M), np.full(M, M), np.zeros(M),
+                                                   np.zeros(M), np.zeros(M)], 1).astype(np.int64),
+                     ["put the red cube in the bowl"], compute_norm_stats(np.zeros((2, 7)),
+                                                                          np.zeros((2, 7))),
+                     cfg.horizon, [], [])
+    tokens = torch.randint(2, cfg.vocab_size, (1, 8))
+    model = VLAPolicy(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=True)
+    ema = [p.detach().clone() for p in model.parameters()]
+    g = torch.Generator().manual_seed(0)
+    times: dict[str, list[float]] = {}
+    parts = {"third CNN": [model.cam_third], "wrist CNN": [model.cam_wrist],
+             "text + FiLM reader": [model.text, model.film_reader],
+             "trunk": list(model.trunk), "DiT head": list(model.head)}
+    started: dict[str, float] = {}
+    for name, mods in parts.items():
+        for m in mods:
+            m.register_forward_pre_hook(lambda *_, n=name: started.__setitem__(n, time.perf_counter()))
+            m.register_forward_hook(lambda *_, n=name: times.setdefault(n, [0.0]).__setitem__(
+                -1, times[n][-1] + time.perf_counter() - started[n]))
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times.setdefault(name, []).append(time.perf_counter() - t0)
+        return out
+
+    for it in range(3 + iters):
+        for n in parts:
+            times.setdefault(n, []).append(0.0)
+        b = timed("collate", lambda: collate(ds, rng.integers(0, M, batch)))
+        x = timed("model_inputs", lambda: model_inputs(b["third"], b["wrist"], b["state"],
+                                                       tokens.expand(batch, -1), ds.stats, "cpu",
+                                                       0.2, g))
+        x.update(actions=b["actions"], mask_wrist=b["mask_wrist"])
+        loss = timed("forward (all)", lambda: model(x, g))
+        opt.zero_grad(set_to_none=True)
+        timed("backward", loss.backward)
+        timed("clip", lambda: torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True))
+        timed("optimiser", opt.step)
+        with torch.no_grad():
+            timed("EMA", lambda: update_ema(ema, list(model.parameters()), 0.999))
+    return {k: 1e3 * float(np.median(v[3:])) for k, v in times.items()}
+
+
+def profile_evaluation(policy: Policy, suites, episodes: int) -> dict[str, float]:
+    """Where an evaluation goes, in seconds (cProfile, so Python is somewhat inflated): physics
+    (mj_step), rendering (scene update, render, pixel read-back), the policy (predict_chunks),
+    and the rest (the env's and the harness's Python)."""
+    import cProfile
+    import pstats
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    res = sim_tasks.evaluate(policy, suites, episodes, log=lambda *_: None)
+    prof.disable()
+    total = time.perf_counter() - t0
+    stats = pstats.Stats(prof).stats                # (file, line, name) -> (cc, nc, tt, ct, ..)
+
+    def own(*names):
+        return sum(v[2] for k, v in stats.items() if any(n in k[2] for n in names))
+
+    out = {"physics": own("mj_step"), "rendering": own("mjr_render", "mjr_readPixels",
+                                                      "mjv_updateScene", "make_current"),
+           "policy": max(v[3] for k, v in stats.items() if k[2] == "predict_chunks")}
+    steps = sum(len(sim_tasks.TASKS[s]) * episodes for s in suites)
+    return {**out, "rest": total - sum(out.values()), "total": total, "episodes": steps,
+            "success": res["avg"]}
 
 
 def cmd_ablate(args) -> int:
@@ -2570,12 +2666,26 @@ def cmd_bench(args) -> int:
     torch.set_num_threads(args.threads or torch.get_num_threads())
     vocab = len(Tokenizer.build([t.instruction for t in sim_tasks.all_tasks()]))
     cfg = (tiny_train_config() if args.tiny else TrainConfig()).policy_config(vocab, 24)
-    r = bench_model(cfg, batch=args.batch_size)
-    print(f"{'tiny' if args.tiny else 'default'} model, {r['params'] / 1e6:.2f}M parameters, "
-          f"{torch.get_num_threads()} threads:")
-    print(f"  inference: {r['ms_per_chunk']:.1f} ms per action chunk (H={cfg.horizon}, "
-          f"K={cfg.num_euler_steps} Euler steps, batch 1)")
-    print(f"  training: {r['train_samples_per_s']:.0f} samples/s at batch {args.batch_size}")
+    print(f"{'tiny' if args.tiny else 'default'} model, {torch.get_num_threads()} threads, "
+          f"{'alternating with the plain PyTorch step, ' if args.compare else ''}"
+          f"{args.repeats} run(s):")
+    for rep in range(args.repeats):
+        for plain in ((False, True) if args.compare else (False,)):
+            r = bench_model(cfg, batch=args.batch_size, plain=plain)
+            print(f"  {'plain' if plain else 'train()'} step: {r['train_samples_per_s']:6.0f} "
+                  f"samples/s at batch {args.batch_size};  inference {r['ms_per_chunk']:5.1f} ms "
+                  f"per chunk (H={cfg.horizon}, K={cfg.num_euler_steps}, batch 1)")
+    if args.profile:
+        print(f"where a training step goes (batch {args.batch_size}, ms, medians):")
+        for name, ms in profile_train_step(cfg, args.batch_size).items():
+            print(f"  {name:20s} {ms:7.2f}")
+    if args.ckpt:
+        suites = sim_tasks.parse_suites(args.suites)
+        p = profile_evaluation(load_policy(args.ckpt), suites, args.episodes)
+        print(f"where an evaluation goes ({p['episodes']} episodes of {', '.join(suites)}, "
+              f"{p['total']:.1f} s, success {100 * p['success']:.1f}%):")
+        for name in ("physics", "rendering", "policy", "rest"):
+            print(f"  {name:10s} {p[name]:6.1f} s  {100 * p[name] / p['total']:4.0f}%")
     return 0
 
 
@@ -2623,6 +2733,12 @@ def add_experiment_commands(sub) -> None:
     q.add_argument("--tiny", action="store_true", help="the tiny model")
     q.add_argument("--batch-size", type=int, default=32, help="training batch")
     q.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    q.add_argument("--compare", action="store_true", help="alternate with the plain PyTorch step")
+    q.add_argument("--repeats", type=int, default=1, help="runs of each, alternated")
+    q.add_argument("--profile", action="store_true", help="also time each part of a step")
+    q.add_argument("--ckpt", default=None, help="also profile an evaluation of this checkpoint")
+    q.add_argument("--suites", default="goal,goal_ood", help="suites of that evaluation")
+    q.add_argument("--episodes", type=int, default=5, help="episodes per task of that evaluation")
     q.set_defaults(func=cmd_bench)
 
 

@@ -41,6 +41,9 @@ from typing import Protocol
 
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
     os.environ["MUJOCO_GL"] = "egl"  # headless default; set MUJOCO_GL yourself to override
+# Mesa's software rasteriser renders a 64 px image faster in the calling thread than with worker
+# threads (1.3x per env step here), and pixel for pixel the same
+os.environ.setdefault("LP_NUM_THREADS", "0")
 import mujoco  # noqa: E402  (after MUJOCO_GL is chosen)
 import numpy as np  # noqa: E402
 
@@ -444,8 +447,10 @@ class TaskEnv:
         return self.observe()
 
     # -- step -------------------------------------------------------------------------------------
-    def step(self, action) -> tuple[dict, bool, bool]:
-        """Apply one 7-D action (clipped to MAX_DPOS / MAX_DROT) over 25 physics steps."""
+    def step(self, action, render: bool = True) -> tuple[dict, bool, bool]:
+        """Apply one 7-D action (clipped to MAX_DPOS / MAX_DROT) over 25 physics steps ->
+        (obs, success, done). render=False leaves the images out of obs (a policy that will not
+        look at them); done also when an object of the task has fallen off the table."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 7 finite numbers [dx dy dz droll dpitch dyaw grip], got {action!r}")
@@ -466,20 +471,23 @@ class TaskEnv:
         for n, z0 in self._rest_z.items():               # for outcome(): what was picked up
             self._max_lift[n] = max(self._max_lift[n], d.body(n).xpos[2] - z0)
         success = self.success()
-        return self.observe(), success, success or self.steps >= self.max_steps
+        lost = any(d.body(o).xpos[2] < -0.03 for o, _ in self.task.steps)   # it cannot come back
+        return self.observe(render), success, success or lost or self.steps >= self.max_steps
 
     # -- observe ----------------------------------------------------------------------------------
     def render(self, camera: str) -> np.ndarray:
         self.renderer.update_scene(self.data, camera=camera)
         return self.renderer.render()                      # (S, S, 3) uint8, a fresh array
 
-    def observe(self) -> dict:
-        """The observation dict; see observation_spec()."""
+    def observe(self, render: bool = True) -> dict:
+        """The observation dict; see observation_spec(). render=False: no images."""
         d = self.data
         pose = np.concatenate([d.site_xpos[self._ee], mat_to_rpy(d.xmat[self._hand].reshape(3, 3))])
-        return {"third": self.render("third"), "wrist": self.render("wrist"),
-                "ee_pose": pose.astype(np.float32),
-                "gripper": np.float32(sum(d.qpos[q] for q in self._fingers))}
+        obs = {"ee_pose": pose.astype(np.float32),
+               "gripper": np.float32(sum(d.qpos[q] for q in self._fingers))}
+        if render:
+            obs["third"], obs["wrist"] = self.render("third"), self.render("wrist")
+        return obs
 
     # -- task state -------------------------------------------------------------------------------
     def half_height(self, obj: str) -> float:
@@ -803,6 +811,9 @@ class BatchPolicy(Protocol):
         """(B,) observation dicts and instructions of the episodes (indices into the reset
         seeds) that are still running -> one action (B, 7) each."""
 
+    def needs_images(self, episode: int) -> bool:
+        """Will the next act_batch look at this episode's images? (False: not rendered)"""
+
 
 def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,
             place_instruction: str | None = None, swap_after: int = 10) -> list[tuple[str, int]]:
@@ -823,7 +834,7 @@ def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int =
                     else instruction for i in live]
             actions = policy.act_batch([obs[i] for i in live], told, live)
             for i, a in zip(list(live), actions):
-                obs[i], _, done = group[i][0].step(a)
+                obs[i], _, done = group[i][0].step(a, render=policy.needs_images(i))
                 held = closed_for[i] >= swap_after or obs[i]["gripper"] < HELD_BELOW
                 closed_for[i] = closed_for[i] + 1 if held else 0
                 if done:
@@ -859,14 +870,15 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
     t0, n_done = time.time(), 0
     n_total = sum(len(TASKS[s]) for s in suites) * episodes * len(seeds)
     for suite in suites:
-        per_seed, per_task, failures = [], {}, {}
+        per_seed, per_task, failures, per_episode = [], {}, {}, {}
         for seed in seeds:
             wins = []
             for task in TASKS[suite]:
                 outcomes = rollout(policy, task.id, eval_episode_seeds(task, episodes, seed))
-                for o, k in outcomes:    # e.g. "no grasp", or "no grasp #2" in a two-object task
-                    if o != "success":
-                        why = o if k == 0 else f"{o} #{k + 1}"
+                named = [o if k == 0 or o == "success" else f"{o} #{k + 1}" for o, k in outcomes]
+                per_episode.setdefault(task.id, []).extend(named)    # "no grasp #2": 2nd object
+                for why in named:
+                    if why != "success":
                         failures[why] = failures.get(why, 0) + 1
                 ok = [o == "success" for o, _ in outcomes]
                 per_task.setdefault(task.id, []).extend(ok)
@@ -876,7 +888,7 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
         rate = float(np.mean(per_seed))
         res["suites"][suite] = {"success": rate, "per_seed": per_seed, "chance": chance_level(suite),
                                 "per_task": {k: float(np.mean(v)) for k, v in per_task.items()},
-                                "failures": failures}
+                                "failures": failures, "outcomes": per_episode}
         el = time.time() - t0
         why = ", ".join(f"{k} {v}" for k, v in failures.items())
         log(f"  {suite:12s} {100 * rate:5.1f}%  (chance {100 * chance_level(suite):.0f}%)   "

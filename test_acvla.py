@@ -1398,6 +1398,9 @@ class _ClosingPolicy:
     def reset(self, episode_seeds):
         self.told = []
 
+    def needs_images(self, episode):
+        return True
+
     def act_batch(self, obs, instructions, episodes):
         self.told.append((instructions[0], float(obs[0]["gripper"])))
         a = np.zeros((len(obs), 7), np.float32)
