@@ -1,50 +1,55 @@
 """piper.py: drive a real AgileX PIPER arm over CAN with a trained AC-VLA policy, safely.
 
-The paper's real-world results (Sec. 4.4, "Evaluation on Real-World Scene") run on a 6-DoF PIPER arm
-with a wrist camera and a third-person camera. This shim runs a policy trained in this repository on
-your own PIPER with the standard library and numpy: no vendor SDK, no ROS. The wire format follows
-AgileX's SDK (piper_sdk 0.6.2, protocol "V2", firmware >= V1.5-2).
+The paper's real-world results (Sec. 4.4, "Evaluation on Real-World Scene") run on a 6-DoF PIPER
+arm with a wrist camera and a third-person camera. This file runs a policy trained here on your own
+PIPER with the standard library and numpy: no vendor SDK, no ROS. The wire format follows AgileX's
+SDK (piper_sdk 0.6.2, protocol "V2", firmware >= V1.5-2).
 
 Without hardware first (CPU only, seconds each; the simulated arm starts at the ready pose):
 
     python piper.py status --sim
-    python piper.py run --sim --ckpt demo --steps 40             # the control loop, a built-in demo policy
-    python piper.py run --sim --ckpt demo --steps 3 --dry-run    # print the frames instead of sending
+    python piper.py run --sim --ckpt demo --steps 40             # a built-in demo policy
+    python piper.py run --sim --ckpt demo --steps 3 --dry-run    # print the frames, send nothing
 
 On the arm (bring the CAN interface up once per boot; the PIPER talks at 1 Mbit/s):
 
     sudo ip link set can0 up type can bitrate 1000000
-    python piper.py status --can can0                            # decoded feedback, printed once
-    python piper.py ready --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30   # slowly, then confirmed
+    python piper.py status --can can0                            # decoded feedback, once
+    python piper.py ready --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30
     python piper.py run --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30 --ckpt CKPT \\
         --instruction "put the banana on the plate" --third-cam /dev/video0 --wrist-cam /dev/video2
-    python piper.py estop --can can0                             # quick stop from a second terminal: THE ARM SINKS
+    python piper.py estop --can can0         # from a second terminal: THE ARM SINKS, no hold
 
 Tests: python -m pytest -q test_acvla.py -k piper
 
 One control step, at the checkpoint's control rate (20 Hz):
 
-    cameras + feedback -> obs: images, fingertip pose and gripper opening in the simulator's world frame
-      -> policy.act(obs, instruction) -> a (7,) = [dx dy dz (m), drx dry drz (rad), g (<= 0 open, > 0 closed)]
-      -> held target (as the simulator): tip_w += a[:3], |step| <= max_speed / rate; rpy locked unless --free-rotation
+    cameras + feedback -> obs: images, fingertip pose and gripper opening in the sim's world frame
+      -> policy.act(obs, instruction) -> a (7,) = [dx dy dz m, drx dry drz rad, g (> 0 closed)]
+      -> held target (as the simulator): tip_w += a[:3], |step| <= max_speed / rate;
+         rpy kept unless --free-rotation
       -> world -> base: tip_b = Rz(yaw) tip_w + origin, R_flange = Rz(yaw) R(rpy_w) Rx(pi)
-      -> limits: tip in the box, within max_lead of the measured tip, wrist centre outside the keep-out cylinder
-      -> refused if: holding, stale feedback, joint feedback beyond a limit or jumping, error state, drivers off
-      -> one frame group that Ctrl-C cannot cut: 0x151 (mode), 0x152-0x154 (flange = tip - R z tool), 0x159
+      -> limit_target: within max_lead of the measured tip, in the box, wrist out of the keep-out
+      -> refused (the arm holds) on: stale feedback, a joint beyond its limit or jumping, an
+         error state, drivers off, another commander on the bus; the watchdog also on a stall
+      -> one group Ctrl-C cannot cut: 0x151 mode, 0x152-0x154 flange = tip - R z tool, 0x159
 
-Units: metres, radians, N*m, seconds (time.monotonic()). The wire uses 0.001 mm, 0.001 degree and
-0.001 N*m in big-endian int32/int16 fields; an out-of-range value is an error, never a silent wrap.
-Poses are (x, y, z, rx, ry, rz) with R = Rz(rz) @ Ry(ry) @ Rx(rx), in the simulator and on the arm.
+Units: metres, radians, N*m, seconds (time.monotonic()). The wire uses 0.001 mm, 0.001 degree
+and 0.001 N*m in big-endian int32/int16 fields; an out-of-range value is an error, never a
+silent wrap. Poses are (x, y, z, rx, ry, rz) with R = Rz(rz) @ Ry(ry) @ Rx(rx), in the
+simulator and on the arm.
 
-Stopping (README "Stopping"): Ctrl-C or `kill -INT PID` holds the measured pose, motors on, exit 130.
-A quick stop (`estop`, 0x150 01) does NOT hold: the arm sinks slowly under damping (SDK demo README;
-piper_sdk issue 66). "Resume" (0x150 02) removes motor power and drops the arm: never sent here.
+Stopping (README "Stopping"): Ctrl-C or `kill -INT PID` holds the measured pose, motors on, exit
+130. A quick stop (`estop`, 0x150 01) does NOT hold: the arm sinks slowly under damping (SDK demo
+README; piper_sdk issue 66). "Resume" (0x150 02) removes motor power and drops the arm: never
+sent here.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import errno
 import logging
 import math
@@ -69,7 +74,7 @@ log = logging.getLogger("piper")
 # 1. Constants
 # =================================================================================================
 PIPER_BITRATE = 1_000_000  # bit/s, classic CAN, 11-bit IDs, DLC always 8, big-endian fields
-ID_MOTION_CTRL_1 = 0x150  # B0: 0x01 quick stop (the arm sinks), 0x02 "resume" (= reset: the arm drops)
+ID_MOTION_CTRL_1 = 0x150  # B0: 0x01 quick stop (the arm sinks), 0x02 "resume" (the arm drops)
 ID_MODE = 0x151  # control mode, move mode, speed %, MIT flag, dwell, installation
 ID_END_POSE = (0x152, 0x153, 0x154)  # flange target X,Y / Z,RX / RY,RZ
 ID_JOINTS = (0x155, 0x156, 0x157)  # joint target J1,J2 / J3,J4 / J5,J6
@@ -80,21 +85,24 @@ ID_ARM_STATUS = 0x2A1
 ID_END_POSE_FB = (0x2A2, 0x2A3, 0x2A4)  # same layout as 0x152-0x154
 ID_JOINTS_FB = (0x2A5, 0x2A6, 0x2A7)  # same layout as 0x155-0x157
 ID_GRIPPER_FB = 0x2A8
-ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260: voltage, temperatures, enabled bit
-# Only a commander sends these: hearing one means a teach-input arm or another program shares the bus.
+ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260: volts, temps, enabled bit
+# Only a commander sends these: hearing one means a teach-input arm or another program is on the bus.
 COMMAND_IDS = frozenset(range(0x150, 0x160)) | {0x191, ID_MASTER_SLAVE, ID_ENABLE}
-SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))  # a 0x470 offset is set
+SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))  # 0x470 offset
+# Which frames make up each kind of feedback: a kind is as old as its oldest frame.
+FEEDBACK_IDS = {"status": (ID_ARM_STATUS,), "ee_pose": ID_END_POSE_FB, "joints": ID_JOINTS_FB,
+                "drivers": ID_MOTOR_LOW_SPEED}
 
 CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06  # 0x151 B0 / 0x2A1 B0
 MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02  # 0x151 B1 / 0x2A1 B2
 ARM_NORMAL, ARM_ESTOP = 0x00, 0x01  # 0x2A1 B1
-CTRL_MODE_NAMES = ("standby", "CAN command control", "teach", "Ethernet", "Wi-Fi", "remote controller",
+CTRL_MODE_NAMES = ("standby", "CAN command control", "teach", "Ethernet", "Wi-Fi", "remote",
                    "linkage teach-input (master arm)", "offline trajectory")  # 0x2A1 B0
-MOVE_MODE_NAMES = ("MOVE P", "MOVE J", "MOVE L", "MOVE C", "MOVE M", "MOVE CPV")  # 0x2A1 B2
-ARM_STATUS_NAMES = ("normal", "emergency stop", "no IK solution", "singularity", "target beyond limit",
-                    "joint communication error", "joint brake not released", "collision", "over-speed while drag-teaching",
-                    "joint status error", "other error", "teach recording", "teach executing", "teach paused",
-                    "main-board NTC over-temperature", "brake-resistor NTC over-temperature")  # 0x2A1 B1
+ARM_STATUS_NAMES = ("normal", "emergency stop", "no IK solution", "singularity",
+                    "target beyond limit", "joint communication error", "joint brake not released",
+                    "collision", "over-speed while drag-teaching", "joint status error",
+                    "other error", "teach recording", "teach executing", "teach paused",
+                    "main-board over-temperature", "brake-resistor over-temperature")  # 0x2A1 B1
 ENABLED_BIT = 1 << 6  # bit 6 of 0x2A8 B6 and of 0x261-0x266 B5: driver enabled
 
 M_TO_WIRE = 1e6  # metres -> 0.001 mm (positions, gripper width)
@@ -102,22 +110,22 @@ RAD_TO_WIRE = 180_000.0 / math.pi  # radians -> 0.001 degree
 NM_TO_WIRE = 1000.0  # N*m -> 0.001 N*m
 POSE_SCALES = (M_TO_WIRE,) * 3 + (RAD_TO_WIRE,) * 3  # x y z rx ry rz
 # Largest |wire value| accepted; the SDK drops feedback beyond these as "abnormal data".
-WIRE_MAX_POSITION, WIRE_MAX_POSE_ANGLE = 1_000_000, 361_000  # 1 m, 361 deg
-WIRE_MAX_JOINT, WIRE_MAX_GRIPPER, WIRE_MAX_EFFORT = 360_000, 150_000, 5_000  # one turn, 150 mm, 5 N*m
+POSE_LIMITS = (1_000_000,) * 3 + (361_000,) * 3  # 1 m, 361 deg
+WIRE_MAX_JOINT, WIRE_MAX_GRIPPER, WIRE_MAX_EFFORT = 360_000, 150_000, 5_000  # 1 turn, 150 mm, 5 N*m
 
 JOINT_LIMITS_RAD = ((-2.6179, 2.6179), (0.0, 3.14), (-2.967, 0.0),
-                    (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6 (low, high), SDK table
-GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's opening range is the same 0..0.07 m
-TOOL_M = 0.145  # flange -> fingertip point along the flange z axis (the SDK demo's gripper, ~145 mm)
-WRIST_TO_FLANGE_M = 0.091  # J5/J6 wrist centre -> flange (SDK DH d6): the point whose radius the keep-out limits
-HAND_TO_FLANGE = np.diag([1.0, -1.0, -1.0])  # Rx(pi): the simulator's hand points its fingers along -z, the flange along +z
-SIM_HOME_W = (0.0, -0.02, 0.12)  # m, world: where the simulator's demos start (sim_tasks.HOME), the ready point
-SIM_BOX_B = (0.15, 0.55, -0.22, 0.22, 0.005, 0.30)  # the simulator's workspace in the default base frame (--sim)
+                    (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6, SDK table
+GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's range is the same 0..0.07
+TOOL_M = 0.145  # flange -> fingertip point along the flange z axis (the SDK demo's gripper)
+WRIST_TO_FLANGE_M = 0.091  # J5/J6 wrist centre -> flange (SDK DH d6): the point the keep-out limits
+HAND_TO_FLANGE = np.diag([1.0, -1.0, -1.0])  # Rx(pi): the sim's fingers point along -z, flange +z
+SIM_HOME_W = (0.0, -0.02, 0.12)  # m, world: where the simulator's demos start, the ready point
+SIM_BOX_B = (0.15, 0.55, -0.22, 0.22, 0.005, 0.30)  # the simulator's workspace, default base frame
 
 READ_POLL_S = 0.05  # the reader wakes this often even on a silent bus
 WATCHDOG_PERIOD_S = 0.02  # the watchdog checks 50 times a second
-ENABLE_RETRY_S = 0.01  # the SDK demo re-sends 0x471 every 10 ms until all drivers report enabled
-DRIVER_INFO_TIMEOUT_S = 1.0  # 0x261-0x266 come slower than the rest (~40 Hz inferred)
+MIN_COMMAND_PERIOD_S = 0.02  # motion commands never closer together than this (50 Hz)
+DRIVER_INFO_TIMEOUT_S = 1.0  # 0x261-0x266 come slower than the rest (~40 Hz)
 FOREIGN_COMMAND_WINDOW_S = 1.0  # refuse to move this long after hearing another commander
 
 
@@ -142,26 +150,21 @@ class Frame(NamedTuple):
 
 
 def to_wire(value: float, scale: float, limit: int, what: str, low: int | None = None) -> int:
-    """SI value -> round(value * scale), checked to lie in [low (default -limit), limit]; never wraps."""
-    v = float(value)
-    raw = round(v * scale) if math.isfinite(v) else None
-    low = -limit if low is None else low
-    if raw is None or not low <= raw <= limit:
-        raise PiperError(f"{what} = {v:.6g} is outside its wire range [{low / scale:.6g}, {limit / scale:.6g}]")
-    return raw
+    """SI value -> round(value * scale), checked to lie in [low (default -limit), limit]."""
+    v, low = float(value), -limit if low is None else low
+    if not (math.isfinite(v) and low <= round(v * scale) <= limit):
+        raise PiperError(f"{what} = {v:.6g} is outside its wire range "
+                         f"[{low / scale:.6g}, {limit / scale:.6g}]")
+    return round(v * scale)
 
 
-def _pair_frames(ids: Sequence[int], values: Sequence[float], scales: Sequence[float], limits: Sequence[int],
-                 names: str) -> list[Frame]:
-    """Six SI values -> three frames of two int32 each (poses, joints; command and feedback alike)."""
+def _pair_frames(ids, values, scales, limits, names: str) -> list[Frame]:
+    """Six SI values -> three frames of two int32 each (poses, joints; command and feedback)."""
     v = np.asarray(values, dtype=float).reshape(-1)
     if v.shape != (6,):
         raise PiperError(f"{names} needs 6 values, got {v.size}")
     raw = [to_wire(v[i], scales[i], limits[i], names.split()[i]) for i in range(6)]
-    return [Frame(ids[i], struct.pack(">ii", raw[2 * i], raw[2 * i + 1])) for i in range(3)]
-
-
-_POSE_LIMITS = (WIRE_MAX_POSITION,) * 3 + (WIRE_MAX_POSE_ANGLE,) * 3
+    return [Frame(ids[i], struct.pack(">ii", *raw[2 * i:2 * i + 2])) for i in range(3)]
 
 
 def encode_mode(move_mode: int, speed_pct: float) -> Frame:
@@ -173,23 +176,24 @@ def encode_mode(move_mode: int, speed_pct: float) -> Frame:
     if move_mode not in (MOVE_P, MOVE_J, MOVE_L):
         raise PiperError(f"move_mode {move_mode!r} is not MOVE_P (0), MOVE_J (1) or MOVE_L (2)")
     speed = to_wire(speed_pct, 1.0, 100, "speed_pct", low=0)
-    # B3 0x00 position-velocity (0xAD would be MIT), B4 dwell 0, B5 installation 0x00 "not set" (as the SDK).
+    # B3 0x00 position-velocity (0xAD would be MIT), B4 dwell 0, B5 installation 0 (as the SDK).
     return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, 0, 0, 0, 0, 0]))
 
 
 def encode_end_pose(pose: Sequence[float], ids: Sequence[int] = ID_END_POSE) -> list[Frame]:
-    """0x152-0x154: flange target (x y z m, rx ry rz rad), acted on in MOVE P / MOVE L; always all
-    three, in order. ids=ID_END_POSE_FB gives the arm's feedback 0x2A2-0x2A4, which has the same layout."""
-    return _pair_frames(ids, pose, POSE_SCALES, _POSE_LIMITS, "x y z rx ry rz")
+    """0x152-0x154: flange target (x y z m, rx ry rz rad), acted on in MOVE P / MOVE L, always all
+    three in order; ids=ID_END_POSE_FB gives the feedback 0x2A2-0x2A4, which has the same layout."""
+    return _pair_frames(ids, pose, POSE_SCALES, POSE_LIMITS, "x y z rx ry rz")
 
 
 def encode_joints(q: Sequence[float], ids: Sequence[int] = ID_JOINTS) -> list[Frame]:
-    """0x155-0x157: joint target J1..J6 (rad), acted on in MOVE J (ids=ID_JOINTS_FB: feedback 0x2A5-0x2A7)."""
+    """0x155-0x157: joint target J1..J6 (rad), acted on in MOVE J (ID_JOINTS_FB: 0x2A5-0x2A7)."""
     return _pair_frames(ids, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
 
 
-def encode_gripper(width_m: float, effort_nm: float, enable: bool = True, clear_error: bool = False) -> Frame:
-    """0x159: opening (m, 0 closed) with an effort limit (N*m, 0..5). B6: bit 0 enable, bit 1 clear error
+def encode_gripper(width_m: float, effort_nm: float, enable: bool = True,
+                   clear_error: bool = False) -> Frame:
+    """0x159: opening (m, 0 closed), effort limit (N*m, 0..5); B6 bit 0 enable, bit 1 clear error
     (the SDK's English table says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
 
     >>> str(encode_gripper(0.050, 1.0))
@@ -197,12 +201,12 @@ def encode_gripper(width_m: float, effort_nm: float, enable: bool = True, clear_
     """
     width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m", low=0)
     effort = to_wire(effort_nm, NM_TO_WIRE, WIRE_MAX_EFFORT, "gripper effort_nm", low=0)
-    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, int(enable) | 2 * int(clear_error), 0))
+    code = int(enable) | 2 * int(clear_error)
+    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, code, 0))
 
 
 def encode_enable(on: bool) -> Frame:
-    """0x471 07 02 enable / 07 01 disable all motors (7 = "all", as every SDK call sends it).
-    Disabling removes power: the arm drops."""
+    """0x471 07 02 enable / 07 01 disable all motors (7 = all). Disabling drops the arm."""
     return Frame(ID_ENABLE, bytes([0x07, 0x02 if on else 0x01, 0, 0, 0, 0, 0, 0]))
 
 
@@ -212,7 +216,7 @@ def encode_estop() -> Frame:
 
 
 def encode_reset() -> Frame:
-    """0x150 02, the SDK's "resume" / ResetPiper: clears errors and removes motor power: THE ARM DROPS."""
+    """0x150 02, the SDK's "resume": clears errors and removes motor power: THE ARM DROPS."""
     return Frame(ID_MOTION_CTRL_1, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))
 
 
@@ -221,11 +225,7 @@ def encode_master_slave(motion_output: bool = True) -> Frame:
     return Frame(ID_MASTER_SLAVE, bytes([0xFC if motion_output else 0xFA, 0, 0, 0, 0, 0, 0, 0]))
 
 
-# --- arm -> host: the dataclasses, decode(), and the encoders the simulated arm uses to answer
-
-def _name(names: Sequence[str], code: int) -> str:
-    return names[code] if code < len(names) else f"code 0x{code:02X}"
-
+# --- arm -> host: the feedback types, decode(), and the encoders the simulated arm answers with
 
 class ArmStatus(NamedTuple):
     """0x2A1: what the arm controller is doing."""
@@ -238,83 +238,83 @@ class ArmStatus(NamedTuple):
     err_code: int  # u16: bits 8-13 J1-J6 angle over limit, bits 0-5 J1-J6 communication error
 
     def describe(self) -> str:
-        comm = [j + 1 for j in range(6) if self.err_code >> j & 1]
-        return (f"{_name(CTRL_MODE_NAMES, self.ctrl_mode)}, {_name(ARM_STATUS_NAMES, self.arm_status)}, "
-                f"{_name(MOVE_MODE_NAMES, self.mode_feed)}, {'moving' if self.motion_status else 'at target'}"
-                + (f", error bits 0x{self.err_code:04X} (comm error J{comm})" if self.err_code else ""))
+        names = [n[c] if c < len(n) else f"code 0x{c:02X}" for n, c in
+                 ((CTRL_MODE_NAMES, self.ctrl_mode), (ARM_STATUS_NAMES, self.arm_status))]
+        return (f"{names[0]}, {names[1]}, move mode {self.mode_feed}, "
+                f"{'moving' if self.motion_status else 'at target'}, error bits 0x{self.err_code:04X}")
 
 
 class Part(NamedTuple):
-    """0x2A2-0x2A4 (kind "ee_pose", flange x y z m / rx ry rz rad) or 0x2A5-0x2A7 ("joints", rad)."""
+    """0x2A2-0x2A4 (kind "ee_pose", flange x y z m / rx ry rz rad) or 0x2A5-0x2A7 ("joints")."""
     kind: str
     first: int  # index of values[0] in the six: 0, 2 or 4
     values: tuple[float, float]
 
 
 class GripperFeedback(NamedTuple):
-    """0x2A8: opening (m), effort (N*m, signed in feedback), status bits (bit 6 enabled, bits 0-5 faults)."""
+    """0x2A8: opening (m), effort (N*m, signed), status bits (bit 6 enabled, bits 0-5 faults)."""
     width_m: float
     effort_nm: float
     status_bits: int
 
 
 class MotorLowSpeed(NamedTuple):
-    """0x261-0x266: one joint driver's slow feedback; status bit 6 = driver enabled (what EnablePiper reads)."""
+    """0x261-0x266: one joint driver's slow feedback (what the SDK's EnablePiper reads)."""
     motor: int  # 1..6
     bus_voltage_v: float
     driver_temp_c: float
     motor_temp_c: float
-    status_bits: int  # bit 4 collision protection tripped, bit 5 driver error, bit 6 enabled, bit 7 stall
+    status_bits: int  # bit 4 collision protection, bit 5 driver error, bit 6 enabled, bit 7 stall
     bus_current_a: float
 
 
 def encode_arm_status(s: ArmStatus) -> Frame:
-    return Frame(ID_ARM_STATUS, struct.pack(">6BH", s.ctrl_mode, s.arm_status, s.mode_feed, s.teach_status,
-                                            s.motion_status, s.trajectory_num, s.err_code))
+    return Frame(ID_ARM_STATUS, struct.pack(">6BH", *s))
 
 
 def encode_gripper_feedback(width_m: float, effort_nm: float, status_bits: int) -> Frame:
     """0x2A8: opening i32 (0.001 mm), effort i16 (0.001 N*m), status u8, one reserved byte."""
     width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m")
-    return Frame(ID_GRIPPER_FB, struct.pack(">ihBx", width, to_wire(effort_nm, NM_TO_WIRE, 32767, "effort"),
-                                            status_bits))
+    effort = to_wire(effort_nm, NM_TO_WIRE, 32767, "gripper effort_nm")
+    return Frame(ID_GRIPPER_FB, struct.pack(">ihBx", width, effort, status_bits))
 
 
-def encode_motor_low_speed(motor: int, bus_voltage_v: float, driver_temp_c: float, motor_temp_c: float,
-                           status_bits: int, bus_current_a: float) -> Frame:
-    """0x260 + motor: voltage u16 (0.1 V), driver temp i16 (C), motor temp i8 (C), status u8, current u16 (mA)."""
+def encode_motor_low_speed(motor: int, bus_voltage_v: float, driver_temp_c: float,
+                           motor_temp_c: float, status_bits: int, bus_current_a: float) -> Frame:
+    """0x260 + motor: volts u16 (0.1 V), driver i16 (C), motor i8 (C), status u8, current u16 (mA)."""
     return Frame(0x260 + motor, struct.pack(
-        ">HhbBH", to_wire(bus_voltage_v, 10.0, 65535, "volts", 0), to_wire(driver_temp_c, 1.0, 32767, "t_drv"),
-        to_wire(motor_temp_c, 1.0, 127, "t_mot"), status_bits, to_wire(bus_current_a, 1000.0, 65535, "amps", 0)))
+        ">HhbBH", to_wire(bus_voltage_v, 10.0, 65535, "volts", 0),
+        to_wire(driver_temp_c, 1.0, 32767, "driver temp"), to_wire(motor_temp_c, 1.0, 127, "temp"),
+        status_bits, to_wire(bus_current_a, 1000.0, 65535, "amps", 0)))
 
 
 def decode(frame: Frame):
-    """A feedback frame -> ArmStatus / Part / GripperFeedback / MotorLowSpeed in SI units; None for an
-    ID this shim does not read; PiperError for a short frame or one the SDK would drop as abnormal.
+    """A feedback frame -> ArmStatus / Part / GripperFeedback / MotorLowSpeed in SI units; None for
+    an ID not read here; PiperError for a short frame or one the SDK would drop as abnormal.
 
     >>> decode(Frame(0x2A5, bytes.fromhex("00002710ffffb1e0")))  # J1 = 10 deg, J2 = -20 deg
     Part(kind='joints', first=0, values=(0.17453292519943295, -0.3490658503988659))
     """
     cid, data = frame.can_id, bytes(frame.data)
     pose, joints = cid in ID_END_POSE_FB, cid in ID_JOINTS_FB
-    if not (pose or joints or cid in (ID_ARM_STATUS, ID_GRIPPER_FB) or cid in ID_MOTOR_LOW_SPEED):
+    if not (pose or joints or cid in (ID_ARM_STATUS, ID_GRIPPER_FB, *ID_MOTOR_LOW_SPEED)):
         return None
     if len(data) != 8:
         raise PiperError(f"0x{cid:03X}: expected 8 data bytes, got {len(data)}")
     if cid == ID_ARM_STATUS:
         return ArmStatus(*struct.unpack(">6BH", data))
     if pose or joints:
-        part = (ID_END_POSE_FB if pose else ID_JOINTS_FB).index(cid)
-        scales = POSE_SCALES[2 * part:2 * part + 2] if pose else (RAD_TO_WIRE,) * 2
-        limits = _POSE_LIMITS[2 * part:2 * part + 2] if pose else (WIRE_MAX_JOINT,) * 2
+        first = 2 * (ID_END_POSE_FB if pose else ID_JOINTS_FB).index(cid)
+        scales = POSE_SCALES[first:first + 2] if pose else (RAD_TO_WIRE,) * 2
+        limits = POSE_LIMITS[first:first + 2] if pose else (WIRE_MAX_JOINT,) * 2
         raw = struct.unpack(">ii", data)
         if any(abs(r) > lim for r, lim in zip(raw, limits)):
             raise PiperError(f"0x{cid:03X}: raw values {raw} are beyond the plausible {limits}")
-        return Part("ee_pose" if pose else "joints", 2 * part, (raw[0] / scales[0], raw[1] / scales[1]))
+        return Part("ee_pose" if pose else "joints", first, (raw[0] / scales[0], raw[1] / scales[1]))
     if cid == ID_GRIPPER_FB:
         width, effort, bits = struct.unpack(">ihBx", data)
-        if width > WIRE_MAX_GRIPPER:  # the SDK filters only the top end; a slightly negative width is real
-            raise PiperError(f"0x2A8: gripper width raw value {width} is beyond the plausible {WIRE_MAX_GRIPPER}")
+        if width > WIRE_MAX_GRIPPER:  # the SDK filters only the top end; slightly negative is real
+            raise PiperError(f"0x2A8: gripper width raw value {width} is beyond {WIRE_MAX_GRIPPER}")
         return GripperFeedback(width / M_TO_WIRE, effort / NM_TO_WIRE, bits)
     volts, t_drv, t_mot, bits, amps = struct.unpack(">HhbBH", data)
     return MotorLowSpeed(cid - 0x260, volts / 10.0, float(t_drv), float(t_mot), bits, amps / 1000.0)
@@ -323,9 +323,9 @@ def decode(frame: Frame):
 # =================================================================================================
 # 3. Transports: SocketCAN, slcan serial, python-can (optional), in-memory
 # =================================================================================================
-# recv(timeout_s) -> (frame, arrival time in time.monotonic() seconds), or None when nothing arrived.
-# The arrival time comes from the kernel or the read, not from when the reader got round to it, so a
-# backlog behind a busy policy is never mistaken for fresh feedback.
+# recv(timeout_s) -> (frame, arrival time in time.monotonic() seconds), or None when nothing came.
+# The arrival time comes from the kernel or the read, not from when the reader got round to it,
+# so a backlog behind a busy policy is never mistaken for fresh feedback.
 
 class Transport(Protocol):
     name: str
@@ -337,41 +337,38 @@ class Transport(Protocol):
     def close(self) -> None: ...
 
 
-def _check_frame(frame: Frame) -> None:
-    if not 0 <= frame.can_id <= 0x7FF or len(frame.data) > 8:
-        raise ValueError(f"not a classic 11-bit CAN frame: id 0x{frame.can_id:X}, {len(frame.data)} bytes")
-
-
 def _wall_to_monotonic(t_wall: float) -> float:
     now_wall, now = time.time(), time.monotonic()
-    return now - (now_wall - t_wall) if 0 <= now_wall - t_wall < 1.0 else now  # an odd clock: take "now"
+    return now - (now_wall - t_wall) if 0 <= now_wall - t_wall < 1.0 else now  # odd clock: "now"
 
 
 # --- SocketCAN (Linux kernel CAN, standard library only)
-_CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: u32 can_id, u8 dlc, 3 pad bytes, 8 data bytes
-CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG, CAN_EFF_MASK, CAN_SFF_MASK = 0x80000000, 0x40000000, 0x20000000, 0x1FFFFFFF, 0x7FF
-ARPHRD_CAN, SIOCGSTAMP = 280, 0x8906  # /sys/class/net/<if>/type of a CAN interface; ioctl: kernel rx time
+_CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: u32 can_id, u8 dlc, 3 pad, 8 data bytes
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
+ARPHRD_CAN, SIOCGSTAMP = 280, 0x8906  # /sys/class/net/<if>/type of CAN; ioctl: kernel rx time
 
 
 def pack_socketcan(frame: Frame) -> bytes:
-    _check_frame(frame)
     return _CAN_FRAME.pack(frame.can_id, len(frame.data), bytes(frame.data).ljust(8, b"\x00"))
 
 
 def unpack_socketcan(raw: bytes) -> Frame | None:
-    """16-byte struct can_frame -> Frame; None for error and remote frames (extended IDs keep 29 bits)."""
+    """16-byte struct can_frame -> Frame; None for error and remote frames."""
     can_id, dlc, data = _CAN_FRAME.unpack(raw[:_CAN_FRAME.size])
     if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG):
         return None
-    return Frame(can_id & (CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK), data[:min(dlc, 8)])
+    return Frame(can_id & (CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK), data[:dlc])
 
 
 def check_can_interface(channel: str, sysfs_net: str = "/sys/class/net") -> None:
-    """PiperError with the fixing command unless `channel` is a CAN interface that is up (then check the
-    bitrate yourself: `ip -details link show can0` must say 1000000; a wrong one shows as no frames)."""
-    path, up_cmd = os.path.join(sysfs_net, channel), f"sudo ip link set {channel} up type can bitrate {PIPER_BITRATE}"
+    """PiperError with the fixing command unless `channel` is a CAN interface that is up (check
+    the bitrate yourself: `ip -details link show can0` must say 1000000; else no frames come)."""
+    path = os.path.join(sysfs_net, channel)
+    up_cmd = f"sudo ip link set {channel} up type can bitrate {PIPER_BITRATE}"
     if not os.path.isdir(path):
-        raise PiperError(f"no network interface {channel!r}: plug in the USB-CAN adapter, then `{up_cmd}`")
+        raise PiperError(f"no network interface {channel!r}: plug in the USB-CAN adapter, "
+                         f"then `{up_cmd}`")
     with open(os.path.join(path, "type")) as f_type, open(os.path.join(path, "flags")) as f_flags:
         if int(f_type.read()) != ARPHRD_CAN:
             raise PiperError(f"{channel!r} is not a CAN interface (see `ip link show {channel}`)")
@@ -389,16 +386,17 @@ class SocketCANBus:
             self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
             self._sock.bind((channel,))
         except (AttributeError, OSError) as e:
-            raise PiperError(f"cannot open SocketCAN {channel!r} ({e}); elsewhere than Linux use --slcan or "
-                             "--python-can") from e
+            raise PiperError(f"cannot open SocketCAN {channel!r} ({e}); elsewhere than Linux use "
+                             "--slcan or --python-can") from e
 
     def send(self, frame: Frame) -> None:
         try:
             self._sock.send(pack_socketcan(frame))
         except OSError as e:
             if e.errno == errno.ENOBUFS:  # the TX queue fills when no node acknowledges our frames
-                raise PiperError(f"{self.name}: transmit queue full, nobody acknowledges: check the arm's power, "
-                                 "CAN-H/CAN-L wiring and bitrate (`ip -details -statistics link show`)") from e
+                raise PiperError(f"{self.name}: transmit queue full, nobody acknowledges: check the "
+                                 "arm's power, CAN-H/CAN-L wiring and bitrate "
+                                 "(`ip -details -statistics link show`)") from e
             raise
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
@@ -407,8 +405,9 @@ class SocketCANBus:
         frame = unpack_socketcan(self._sock.recv(_CAN_FRAME.size))
         try:
             import fcntl  # Unix only, like SocketCAN
-            sec, usec = struct.unpack("@ll", fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(struct.calcsize("@ll"))))
-            t = _wall_to_monotonic(sec + usec * 1e-6)  # struct timeval: two C longs
+            timeval = fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(struct.calcsize("@ll")))
+            sec, usec = struct.unpack("@ll", timeval)  # struct timeval: two C longs
+            t = _wall_to_monotonic(sec + usec * 1e-6)
         except (OSError, struct.error):
             t = time.monotonic()
         return (frame, t) if frame else None
@@ -417,9 +416,10 @@ class SocketCANBus:
         self._sock.close()
 
 
-# --- slcan (a USB serial CAN adapter speaking the Lawicel ASCII protocol, e.g. CANable), stdlib tty only
-SLCAN_BITRATE_CODES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3", 125_000: b"S4",
-                       250_000: b"S5", 500_000: b"S6", 800_000: b"S7", 1_000_000: b"S8"}
+# --- slcan (a USB serial adapter speaking the Lawicel ASCII protocol, e.g. CANable), stdlib tty
+SLCAN_BITRATE_CODES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3",
+                       125_000: b"S4", 250_000: b"S5", 500_000: b"S6", 800_000: b"S7",
+                       1_000_000: b"S8"}
 
 
 def format_slcan(frame: Frame) -> bytes:
@@ -428,13 +428,12 @@ def format_slcan(frame: Frame) -> bytes:
     >>> format_slcan(encode_enable(True))
     b't47180702000000000000\\r'
     """
-    _check_frame(frame)
-    return f"t{frame.can_id:03X}{len(frame.data)}{bytes(frame.data).hex().upper()}\r".encode("ascii")
+    return f"t{frame.can_id:03X}{len(frame.data)}{bytes(frame.data).hex().upper()}\r".encode()
 
 
 def parse_slcan(line: bytes) -> Frame | None:
-    """One slcan line (no CR) -> Frame; None for acks, remote frames and replies; PiperError if garbled.
-    Characters after the data (the optional timestamp) are ignored."""
+    """One slcan line (no CR) -> Frame; None for acks, remote frames and replies; PiperError if
+    garbled. Characters after the data (the optional timestamp) are ignored."""
     line = line.strip(b"\x07\n ")
     if line[:1] not in (b"t", b"T"):
         return None
@@ -453,29 +452,32 @@ class SlcanBus:
     """An slcan adapter on a tty, one handle for both directions, locked (flock) so that a second
     program cannot share it: while `run` holds the port, stop the run itself (Ctrl-C, kill -INT)."""
 
-    def __init__(self, port: str = "/dev/ttyACM0", bitrate: int = PIPER_BITRATE, open_delay_s: float = 2.0):
+    def __init__(self, port: str = "/dev/ttyACM0", bitrate: int = PIPER_BITRATE,
+                 open_delay_s: float = 2.0):
         import fcntl
         import termios
         import tty
         self.name, self.bad_lines, self._buf, self._buf_t = f"slcan {port}", 0, b"", 0.0
         if bitrate not in SLCAN_BITRATE_CODES:
             raise PiperError(f"slcan has no code for {bitrate} bit/s; the PIPER needs {PIPER_BITRATE}")
-        busy = (f"serial port {port} is busy: another program holds it (a running `piper.py run`, the piper_sdk, "
-                f"slcand, ModemManager); find it with `fuser -v {port}`")
+        busy = (f"serial port {port} is busy: another program holds it (a running `piper.py run`, "
+                f"the piper_sdk, slcand, ModemManager); find it with `fuser -v {port}`")
         try:  # O_NONBLOCK so open() cannot hang on modem lines; blocking again below
             self._fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as e:
-            raise PiperError(busy if e.errno == errno.EBUSY else f"no serial port {port} ({e.strerror}): check "
-                             "`ls /dev/ttyACM* /dev/ttyUSB*` and the dialout group") from e
+            raise PiperError(busy if e.errno == errno.EBUSY else f"no serial port {port} "
+                             f"({e.strerror}): check `ls /dev/ttyACM* /dev/ttyUSB*` and the dialout "
+                             "group") from e
         try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the lock pyserial's exclusive=True takes
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as pyserial's exclusive=True
             tty.setraw(self._fd)
         except (OSError, termios.error) as e:
             os.close(self._fd)
-            raise PiperError(busy if isinstance(e, BlockingIOError) else f"{port} is not a serial port ({e})") from e
+            raise PiperError(busy if isinstance(e, BlockingIOError) else
+                             f"{port} is not a serial port ({e})") from e
         os.set_blocking(self._fd, True)
-        time.sleep(open_delay_s)  # python-can waits 2 s: some adapters reset when the port opens (--slcan-delay)
-        self._write(b"\r\r\rC\r" + SLCAN_BITRATE_CODES[bitrate] + b"\rO\r")  # flush, close, bitrate, open
+        time.sleep(open_delay_s)  # as python-can: some adapters reset when the port opens
+        self._write(b"\r\r\rC\r" + SLCAN_BITRATE_CODES[bitrate] + b"\rO\r")  # flush, close, rate, open
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -497,7 +499,7 @@ class SlcanBus:
                     self.bad_lines += 1
                     continue
                 if frame is not None:
-                    return frame, self._buf_t  # the time the read that completed this line returned
+                    return frame, self._buf_t  # when the read that completed this line returned
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not select.select([self._fd], [], [], remaining)[0]:
                 return None
@@ -520,23 +522,24 @@ class PythonCanBus:
         try:
             import can
         except ImportError as e:
-            raise PiperError("python-can is not installed (`pip install python-can`); --can and --slcan need "
-                             "nothing extra") from e
+            raise PiperError("python-can is not installed (`pip install python-can`); --can and "
+                             "--slcan need nothing extra") from e
         self._can = can
         try:
             self._bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate)
-        except Exception as e:  # python-can raises many types here (CanError, OSError, ImportError...)
+        except Exception as e:  # python-can raises many types here (CanError, OSError, ...)
             raise PiperError(f"python-can could not open {interface}:{channel}: {e}") from e
 
     def send(self, frame: Frame) -> None:
-        _check_frame(frame)
-        self._bus.send(self._can.Message(arbitration_id=frame.can_id, data=bytes(frame.data), is_extended_id=False))
+        self._bus.send(self._can.Message(arbitration_id=frame.can_id, data=bytes(frame.data),
+                                         is_extended_id=False))
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
         msg = self._bus.recv(timeout_s)
         if msg is None or msg.is_error_frame or msg.is_remote_frame:
             return None
-        return Frame(msg.arbitration_id, bytes(msg.data)), _wall_to_monotonic(getattr(msg, "timestamp", 0.0))
+        t = _wall_to_monotonic(getattr(msg, "timestamp", 0.0))
+        return Frame(msg.arbitration_id, bytes(msg.data)), t
 
     def close(self) -> None:
         self._bus.shutdown()
@@ -544,8 +547,8 @@ class PythonCanBus:
 
 # --- In memory (tests, the simulated arm)
 class MemoryBus:
-    """An in-memory CAN bus: a frame one port sends reaches every other port (a sender does not hear
-    itself). `log` keeps the last frames as (monotonic time, sender name, frame)."""
+    """An in-memory CAN bus: a frame one port sends reaches every other port (a sender does not
+    hear itself). `log` keeps the last frames as (monotonic time, sender name, frame)."""
 
     def __init__(self):
         self.ports, self.lock, self.log = [], threading.Lock(), deque(maxlen=20_000)
@@ -558,19 +561,19 @@ class MemoryBus:
 
 
 class MemoryPort:
-    """One node's connection to a MemoryBus (a Transport); a port nobody reads drops frames past 10,000."""
+    """One node's connection to a MemoryBus (a Transport); an unread port drops frames past 10,000."""
 
     def __init__(self, bus: MemoryBus, name: str):
         self.name, self.bus, self.queue = f"memory:{name}", bus, queue.Queue(maxsize=10_000)
 
     def send(self, frame: Frame) -> None:
-        _check_frame(frame)
+        frame = Frame(frame.can_id, bytes(frame.data))
         with self.bus.lock:
             t = time.monotonic()
-            self.bus.log.append((t, self.name, Frame(frame.can_id, bytes(frame.data))))
+            self.bus.log.append((t, self.name, frame))
             for port in self.bus.ports:
                 if port is not self and not port.queue.full():
-                    port.queue.put_nowait((Frame(frame.can_id, bytes(frame.data)), t))
+                    port.queue.put_nowait((frame, t))
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
         with contextlib.suppress(queue.Empty):
@@ -586,16 +589,16 @@ class MemoryPort:
 # =================================================================================================
 # 4. Geometry: fingertip point, world frame <-> base frame
 # =================================================================================================
-# tip_b = Rz(yaw) @ tip_w + origin_b;  R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)  (the hand's fingers point
-# along its -z, the flange's tool axis is +z). Top view with the defaults (yaw 90 deg, origin (0.35, 0, 0)):
+# tip_b = Rz(yaw) @ tip_w + origin_b;  R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)  (the hand's fingers
+# point along its -z, the flange's tool axis is +z). Top view, defaults (yaw 90 deg, origin 0.35 m):
 #
 #                                  +x_w = +y_b
 #                                      ^
 #   [third camera] ---- +y_w ----->    o world origin -------- 0.35 m -------- (PIPER base, z up)
 #   at y_w = -0.2 m, 0.5 m up      table centre, z_w = 0        +x_b points back at the camera
 #
-# The fingertip point is the flange + tool_m along the flange z axis, as the simulator's ee_pose is the
-# point between the fingertips; every box, speed and lead limit in this file is about that point.
+# The fingertip point is the flange + tool_m along the flange z axis, as the simulator's ee_pose is
+# the point between the fingertips; every box, speed and lead limit here is about that point.
 
 def wrap_angle(a):
     """Angle(s) in rad -> [-pi, pi)."""
@@ -604,13 +607,15 @@ def wrap_angle(a):
 
 def euler_to_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
     """(3, 3) R = Rz(rz) @ Ry(ry) @ Rx(rx), the PIPER's and the simulator's convention."""
-    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
+    cx, sx, cy, sy = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
     return np.array([[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-                     [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], [-sy, cy * sx, cy * cx]])
+                     [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+                     [-sy, cy * sx, cy * cx]])
 
 
 def matrix_to_euler(r: np.ndarray) -> np.ndarray:
-    """(3, 3) -> (3,) rx, ry, rz with ry in [-pi/2, pi/2] (at ry = +-90 deg only rx -+ rz is defined; put in rx)."""
+    """(3, 3) -> (3,) rx, ry, rz with ry in [-pi/2, pi/2] (at ry = +-90 deg, all in rx)."""
     ry = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
     if math.hypot(r[0, 0], r[1, 0]) < 1e-9:
         return np.array([math.atan2(-r[1, 2], r[1, 1]), ry, 0.0])
@@ -618,7 +623,7 @@ def matrix_to_euler(r: np.ndarray) -> np.ndarray:
 
 
 def flange_to_tip(pose, tool_m: float) -> np.ndarray:
-    """(6,) flange pose -> (6,) fingertip pose (same angles): xyz + tool_m along the flange z axis."""
+    """(6,) flange pose -> (6,) fingertip pose (same angles): xyz + tool_m along the flange z."""
     p = np.asarray(pose, dtype=float).copy()
     p[:3] += euler_to_matrix(*p[3:])[:, 2] * tool_m
     return p
@@ -629,7 +634,7 @@ def tip_to_flange(pose, tool_m: float) -> np.ndarray:
 
 
 def world_to_base(pose_w, yaw: float, origin) -> np.ndarray:
-    """(6,) fingertip pose in the world frame (xyz m, rpy of the simulator's hand) -> base frame (flange angles)."""
+    """(6,) fingertip pose, world frame (rpy of the sim's hand) -> base frame (flange angles)."""
     rz = euler_to_matrix(0.0, 0.0, yaw)
     xyz = rz @ np.asarray(pose_w[:3], dtype=float) + origin
     return np.r_[xyz, matrix_to_euler(rz @ euler_to_matrix(*pose_w[3:6]) @ HAND_TO_FLANGE)]
@@ -643,40 +648,36 @@ def base_to_world(pose_b, yaw: float, origin) -> np.ndarray:
 
 
 def wrist_radius(tip_pose_b, tool_m: float) -> float:
-    """Distance (m) of the wrist centre from the base z axis, where the arm's IK flips J1 by +-90 deg."""
+    """Distance (m) of the wrist centre from the base z axis, where the arm's IK flips J1."""
     wrist = flange_to_tip(tip_pose_b, -tool_m - WRIST_TO_FLANGE_M)
     return float(math.hypot(wrist[0], wrist[1]))
 
 
 # =================================================================================================
-# 5. A simulated PIPER: echoes commanded flange poses, with lag, and tells the truth a real arm would
+# 5. A simulated PIPER: follows commanded flange poses, with lag, and tells the truth a real arm
+#    would where the guards need it (no kinematics)
 # =================================================================================================
-SIM_JOINTS = (0.0, 1.2, -1.0, 0.0, 0.6, 0.0)  # rad, J2..J6 as reported (J1 follows the wrist's azimuth)
+SIM_JOINTS = (0.0, 1.2, -1.0, 0.0, 0.6, 0.0)  # rad, J2..J6 as reported (J1 follows the wrist)
 
 
 class SimPiper:
-    """A simulated PIPER on a MemoryBus port, no kinematics. It answers 0x471 (drivers enable after
-    enable_delay_s), 0x151 (unless ignore_mode), 0x150 01 (e-stop) and 0x159, and moves its flange
-    toward 0x152-0x154 targets with a first-order lag (lag_s) at up to speed_pct % of 1 m/s, settling
-    sag_m below the target (a steady tracking error). Truth for tests: J1 = azimuth of the wrist, so it
-    jumps when the wrist passes the base axis as the real IK's does; lowest_tip_z is the lowest its
-    fingertip (tool_m) has been. Faults: arm_status, teach_input, mute, q (J2..J6 reported)."""
+    """A simulated PIPER on a MemoryBus port, feedback at ~200 Hz. Its flange follows complete
+    0x152-0x154 targets with a first-order lag (lag_s), settling sag_m low (a steady tracking
+    error); J1 reads the wrist's azimuth, so it jumps when the wrist crosses the base axis, as the
+    real IK's does; lowest_tip_z is the lowest its fingertip has been. Drivers report enabled
+    enable_delay_s after 0x471; 0x151 is taken unless ignore_mode; 0x150 01 stops it. Faults to
+    set: arm_status, teach_input (ignores every command), mute (no feedback), q[1:]."""
 
-    def __init__(self, port: MemoryPort, pose=None, rate_hz: float = 200.0, enable_delay_s: float = 0.02,
-                 lag_s: float = 0.03, sag_m: float = 0.0, tool_m: float = TOOL_M):
-        self.port, self.dt, self.enable_delay_s, self.lag_s, self.sag_m, self.tool_m = \
-            port, 1.0 / rate_hz, enable_delay_s, lag_s, sag_m, tool_m
+    def __init__(self, port: MemoryPort, pose=None, enable_delay_s: float = 0.02,
+                 lag_s: float = 0.03, sag_m: float = 0.0):
+        self.port, self.enable_delay_s, self.lag_s, self.sag_m = port, enable_delay_s, lag_s, sag_m
         ready = world_to_base([*SIM_HOME_W, 0, 0, 0], math.pi / 2, np.array([0.35, 0.0, 0.0]))
-        self.pose = tip_to_flange(ready, tool_m) if pose is None else np.array(pose, dtype=float)  # (6,) flange
-        self.target: np.ndarray | None = None  # (6,) commanded flange pose
-        wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
-        self.q = np.r_[math.atan2(wrist[1], wrist[0]), SIM_JOINTS[1:]]  # (6,) rad; J1 follows the wrist
-        self.enabled, self.enable_at = False, None
-        self.ctrl_mode, self.move_mode, self.speed_pct = CTRL_STANDBY, MOVE_P, 0
-        self.arm_status, self.teach_input, self.mute, self.ignore_mode = ARM_NORMAL, False, False, False
-        self.gripper_m, self.gripper_target_m, self.gripper_enabled = 0.0, 0.0, False
-        self.received: deque[Frame] = deque(maxlen=10_000)  # every frame heard, for tests
-        self.lowest_tip_z, self.max_j1_step = math.inf, 0.0
+        self.pose = tip_to_flange(ready, TOOL_M) if pose is None else np.array(pose, dtype=float)
+        self.q = np.r_[self._j1(), SIM_JOINTS[1:]]  # (6,) rad
+        self.target = self.enable_at = None  # (6,) commanded flange pose; when drivers enable
+        self.enabled = self.teach_input = self.mute = self.ignore_mode = False
+        self.ctrl_mode, self.move_mode, self.arm_status = CTRL_STANDBY, MOVE_P, ARM_NORMAL
+        self.gripper_m, self.lowest_tip_z, self.max_j1_step = 0.0, math.inf, 0.0
         self._parts: dict[int, tuple[int, int]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sim-piper", daemon=True)
@@ -690,73 +691,66 @@ class SimPiper:
         self._thread.join(timeout=2.0)
         self.port.close()
 
+    def _j1(self) -> float:
+        wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
+        return math.atan2(wrist[1], wrist[0])  # flips by pi when the wrist crosses the base axis
+
     def _loop(self) -> None:
-        next_t, tick = time.monotonic(), 0
-        while not self._stop.is_set():
+        tick, last = 0, time.monotonic()
+        while not self._stop.wait(0.005):
             while (got := self.port.recv(0)) is not None:
                 self._handle(got[0])
-            self._step()
+            now = time.monotonic()
+            self._step(now - last)
             if not self.mute:
-                for frame in self._feedback(tick % 5 == 0):  # driver info at 40 Hz, the rest at 200 Hz
+                for frame in self._feedback(drivers=tick % 5 == 0):  # driver info 5x slower
                     self.port.send(frame)
-            tick, next_t = tick + 1, next_t + self.dt
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            tick, last = tick + 1, now
 
     def _handle(self, frame: Frame) -> None:
-        self.received.append(frame)
         cid, d = frame.can_id, bytes(frame.data)
-        if self.teach_input:  # a teach-input arm ignores every command
+        if self.teach_input:
             return
         if cid == ID_ENABLE and d[1] == 0x02 and not self.enabled and self.enable_at is None:
             self.enable_at = time.monotonic() + self.enable_delay_s
-        elif cid == ID_ENABLE and d[1] == 0x01:
-            self.enabled, self.enable_at, self.target = False, None, None
         elif cid == ID_MODE and d[0] == CTRL_CAN and self.enabled and not self.ignore_mode:
-            self.ctrl_mode, self.move_mode, self.speed_pct = CTRL_CAN, d[1], d[2]
+            self.ctrl_mode, self.move_mode = CTRL_CAN, d[1]
         elif cid == ID_MOTION_CTRL_1 and d[0] == 0x01:
             self.arm_status, self.target = ARM_ESTOP, None
-        elif cid in ID_END_POSE:  # a target counts once all three frames arrived, the last one last
+        elif cid in ID_END_POSE:  # a target counts once all three frames arrived, 0x154 last
             self._parts[cid] = struct.unpack(">ii", d)
             if cid == ID_END_POSE[2] and len(self._parts) == 3:
-                raw = [v for i in ID_END_POSE for v in self._parts[i]]
-                self.target = np.array(raw, dtype=float) / POSE_SCALES
+                self.target = np.array([self._parts[i] for i in ID_END_POSE]).ravel() / POSE_SCALES
             if cid == ID_END_POSE[2]:
                 self._parts.clear()
         elif cid == ID_GRIPPER:
-            width, _, code, _ = struct.unpack(">iHBB", d)
-            self.gripper_enabled = bool(code & 1)
-            self.gripper_target_m = min(max(width / M_TO_WIRE, 0.0), GRIPPER_OPEN_M)
+            width = struct.unpack(">i", d[:4])[0] / M_TO_WIRE
+            self.gripper_m = min(max(width, 0.0), GRIPPER_OPEN_M)
 
-    def _step(self) -> None:
+    def _step(self, dt: float) -> None:
         if self.enable_at is not None and time.monotonic() >= self.enable_at:
             self.enabled, self.enable_at = True, None
-        if (self.enabled and self.ctrl_mode == CTRL_CAN and self.arm_status == ARM_NORMAL and self.target is not None
-                and self.move_mode in (MOVE_P, MOVE_L)):
-            goal = self.target - np.array([0, 0, self.sag_m, 0, 0, 0])
+        if (self.enabled and self.ctrl_mode == CTRL_CAN and self.arm_status == ARM_NORMAL
+                and self.target is not None):
+            goal = self.target - [0, 0, self.sag_m, 0, 0, 0]
             err = np.r_[goal[:3] - self.pose[:3], wrap_angle(goal[3:] - self.pose[3:])]
-            step = err * (1.0 - math.exp(-self.dt / self.lag_s))  # first-order tracking
-            cap = max(self.speed_pct, 1) / 100.0 * self.dt  # m (and rad) per tick at 1 m/s
-            step *= min(1.0, cap / max(float(np.abs(step).max()), 1e-12))
-            self.pose = np.r_[self.pose[:3] + step[:3], wrap_angle(self.pose[3:] + step[3:])]
-        if self.gripper_enabled:  # 0.1 m/s
-            self.gripper_m += float(np.clip(self.gripper_target_m - self.gripper_m, -0.1 * self.dt, 0.1 * self.dt))
-        tip = flange_to_tip(self.pose, self.tool_m)
-        self.lowest_tip_z = min(self.lowest_tip_z, float(tip[2]))
-        wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
-        j1 = math.atan2(wrist[1], wrist[0])  # the azimuth flips by pi when the wrist crosses the base axis
+            self.pose = self.pose + err * (1.0 - math.exp(-dt / self.lag_s))  # first-order lag
+            self.pose[3:] = wrap_angle(self.pose[3:])
+        self.lowest_tip_z = min(self.lowest_tip_z, float(flange_to_tip(self.pose, TOOL_M)[2]))
+        j1 = self._j1()
         self.max_j1_step = max(self.max_j1_step, abs(float(wrap_angle(j1 - self.q[0]))))
         self.q[0] = j1
 
     def _feedback(self, drivers: bool) -> list[Frame]:
         ctrl = CTRL_LINKAGE_TEACH_INPUT if self.teach_input else self.ctrl_mode
-        moving = self.target is not None and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4
-        frames = [encode_arm_status(ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)),
-                  *encode_end_pose(self.pose, ID_END_POSE_FB), *encode_joints(self.q, ID_JOINTS_FB),
-                  encode_gripper_feedback(self.gripper_m, 0.0, ENABLED_BIT if self.gripper_enabled else 0)]
-        if drivers:
-            bits = ENABLED_BIT if self.enabled else 0
-            frames += [encode_motor_low_speed(m, 24.0, 30.0, 28.0, bits, 0.0) for m in range(1, 7)]
-        return frames
+        moving = (self.target is not None
+                  and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4)
+        status = ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)
+        frames = [encode_arm_status(status), *encode_end_pose(self.pose, ID_END_POSE_FB),
+                  *encode_joints(self.q, ID_JOINTS_FB), encode_gripper_feedback(self.gripper_m, 0, 0)]
+        bits = ENABLED_BIT if self.enabled else 0
+        return frames + [encode_motor_low_speed(m, 24.0, 30.0, 28.0, bits, 0.0)
+                         for m in range(1, 7) if drivers]
 
 
 # =================================================================================================
@@ -765,23 +759,23 @@ class SimPiper:
 @dataclass
 class SafetyLimits:
     """Limits every command passes through; all about the fingertip point in the base frame."""
-    box_min_m: tuple = SIM_BOX_B[0::2]  # (x, y, z) lower corner of the fingertip box (--workspace; measure your table)
+    box_min_m: tuple = SIM_BOX_B[0::2]  # (x, y, z) lower corner of the fingertip box (--workspace)
     box_max_m: tuple = SIM_BOX_B[1::2]  # (x, y, z) upper corner
     tool_m: float = TOOL_M  # flange -> fingertip point, m
-    keepout_m: float = 0.12  # the wrist centre stays this far from the base z axis, where the IK flips J1, m
+    keepout_m: float = 0.12  # the wrist centre stays this far from the base z axis (IK flips J1), m
     max_lead_m: float = 0.03  # a target at most this far from the measured fingertip, m
     max_lead_rad: float = 0.2  # and each angle at most this far from the measured one, rad
-    joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this between two frames
-    max_rate_hz: float = 50.0  # motion commands never closer together than 1 / max_rate_hz
+    joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this between frames
     gripper_effort_nm: float = 1.0  # effort limit (0..5 N*m) sent with each gripper command
-    feedback_timeout_s: float = 0.25  # feedback older than this is stale (the SDK's liveness check is ~0.25 s)
+    feedback_timeout_s: float = 0.25  # feedback older than this is stale (as the SDK's ~0.25 s)
     policy_timeout_s: float = 1.0  # once moving, no new command for this long: the watchdog holds
 
     def __post_init__(self):
         self.box_min_m, self.box_max_m = tuple(map(float, self.box_min_m)), tuple(map(float, self.box_max_m))
         if len(self.box_min_m) != 3 or any(lo >= hi for lo, hi in zip(self.box_min_m, self.box_max_m)):
-            raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max {self.box_max_m}")
-        for name in ("max_lead_m", "max_lead_rad", "joint_jump_rad", "max_rate_hz", "feedback_timeout_s",
+            raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max "
+                             f"{self.box_max_m}")
+        for name in ("max_lead_m", "max_lead_rad", "joint_jump_rad", "feedback_timeout_s",
                      "policy_timeout_s", "tool_m", "keepout_m"):
             if not getattr(self, name) >= (0 if name in ("tool_m", "keepout_m") else 1e-9):
                 raise PiperError(f"{name} must be positive, got {getattr(self, name)}")
@@ -790,12 +784,11 @@ class SafetyLimits:
 
 
 def limit_target(target, measured, previous, limits: SafetyLimits) -> tuple[np.ndarray, list[str]]:
-    """(6,) fingertip pose target (base frame) -> (target to send, notes on what changed). In order: at
-    most max_lead from the measured fingertip pose, inside the box; a target whose wrist centre enters
-    the keep-out cylinder is replaced by the previous target (SafetyError if there is none)."""
-    t, m = np.array(target, dtype=float).reshape(-1), np.asarray(measured, dtype=float)
-    if t.shape != (6,) or not np.all(np.isfinite(t)):
-        raise SafetyError(f"pose target must be 6 finite numbers, got {target!r}")
+    """(6,) fingertip pose target (base frame) -> (target to send, notes on what changed). In order:
+    at most max_lead from the measured fingertip pose, inside the box; a target whose wrist centre
+    enters the keep-out is replaced by the previous target, if that is still within max_lead
+    (else SafetyError: the arm holds rather than cross the base axis)."""
+    t, m = np.array(target, dtype=float), np.asarray(measured, dtype=float)
     notes, step, dang = [], t[:3] - m[:3], wrap_angle(t[3:] - m[3:])
     if np.linalg.norm(step) > limits.max_lead_m:
         notes.append(f"lead {np.linalg.norm(step):.3f} m > max_lead {limits.max_lead_m}")
@@ -807,45 +800,42 @@ def limit_target(target, measured, previous, limits: SafetyLimits) -> tuple[np.n
     if not np.array_equal(xyz, t[:3]):
         notes.append(f"fingertip {np.round(t[:3], 3).tolist()} m outside the box")
         t[:3] = xyz
-    if wrist_radius(t, limits.tool_m) < limits.keepout_m:
-        if previous is None:
-            raise SafetyError(f"the target puts the wrist within the {limits.keepout_m} m keep-out around the base "
-                              "axis, where the arm's IK flips J1")
-        notes.append(f"wrist inside the {limits.keepout_m} m keep-out, previous target kept")
-        t = np.array(previous, dtype=float)
-    return t, notes
+    if wrist_radius(t, limits.tool_m) >= limits.keepout_m:
+        return t, notes
+    p = None if previous is None else np.asarray(previous, dtype=float)
+    if p is None or (np.linalg.norm(p[:3] - m[:3]) > limits.max_lead_m + 1e-9
+                     or np.abs(wrap_angle(p[3:] - m[3:])).max() > limits.max_lead_rad + 1e-9):
+        raise SafetyError(f"the target puts the wrist within the {limits.keepout_m} m keep-out "
+                          "around the base axis, where the arm's IK flips J1")
+    return p.copy(), notes + [f"wrist inside the {limits.keepout_m} m keep-out, previous target kept"]
 
 
 @dataclass
 class PiperState:
-    """The latest decoded feedback; times are arrival times (time.monotonic()), -inf = never."""
+    """The latest decoded feedback, and when each frame arrived (time.monotonic(), by CAN ID)."""
     status: ArmStatus | None = None  # last 0x2A1
-    status_t: float = -math.inf
-    ee_pose: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (6,) flange x y z m, rx ry rz rad
-    ee_pose_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))  # (3,) one per frame
+    ee_pose: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (6,) flange, m and rad
     joints: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (6,) J1..J6 rad
-    joints_t: np.ndarray = field(default_factory=lambda: np.full(3, -math.inf))
     gripper: GripperFeedback | None = None  # last 0x2A8
-    low_speed: list = field(default_factory=lambda: [None] * 6)  # last MotorLowSpeed per motor
-    low_speed_t: np.ndarray = field(default_factory=lambda: np.full(6, -math.inf))
+    drivers: list = field(default_factory=lambda: [None] * 6)  # last MotorLowSpeed per motor
+    arrived: dict = field(default_factory=dict)  # CAN ID (or "foreign": a commander's) -> time
     joint_jump: str = ""  # set by the reader when a joint's feedback jumped; the arm then holds
-    counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign_commands
+    counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign
     shifted_ids: bool = False  # feedback on 0x2Bx / 0x2Cx: a 0x470 ID offset is set
     last_error: str = ""  # the last transport error the reader saw
 
     def ages(self, now: float) -> dict[str, float]:
-        """Seconds since each kind of feedback arrived (inf if never); a pose counts from its oldest frame."""
-        return {"status": now - self.status_t, "ee_pose": now - float(self.ee_pose_t.min()),
-                "joints": now - float(self.joints_t.min()), "drivers": now - float(self.low_speed_t.min())}
+        """Seconds since each kind of FEEDBACK_IDS arrived, from its oldest frame (inf: never)."""
+        return {kind: now - min(self.arrived.get(i, -math.inf) for i in ids)
+                for kind, ids in FEEDBACK_IDS.items()}
 
-    @property
-    def motors_enabled(self) -> list[bool]:
-        return [bool(m and m.status_bits & ENABLED_BIT) for m in self.low_speed]
+    def drivers_enabled(self) -> bool:
+        return all(m is not None and m.status_bits & ENABLED_BIT for m in self.drivers)
 
 
 @contextlib.contextmanager
 def _ctrl_c_deferred():
-    """Hold back Ctrl-C until the block is done, so a frame group goes out whole (main thread only)."""
+    """Hold back Ctrl-C until the block is done, so a frame group goes out whole (main thread)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -854,7 +844,7 @@ def _ctrl_c_deferred():
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
         if caught and callable(previous):
             previous(signal.SIGINT, None)
         elif caught and previous != signal.SIG_IGN:
@@ -862,23 +852,24 @@ def _ctrl_c_deferred():
 
 
 class PiperArm:
-    """A PIPER behind a Transport, safety on: connect() starts the reader and the watchdog; enable();
-    enter_can_control() (confirmed from 0x2A1); move_to_pose() each step; stop() holds; close()."""
+    """A PIPER behind a Transport, safety on: connect() starts the reader and the watchdog;
+    enable(); enter_can_control() (confirmed from 0x2A1); move_to_pose() each step; stop() holds."""
 
-    def __init__(self, transport: Transport, limits: SafetyLimits | None = None, dry_run: bool = False, echo=print):
-        self.transport, self.limits, self.dry_run, self._echo = transport, limits or SafetyLimits(), dry_run, echo
-        self.dry_run_frames: list[Frame] = []  # what a dry run would have sent
-        self.clipped, self.last_clip = 0, ""  # how many commands a limit changed, and why the last one
+    def __init__(self, transport: Transport, limits: SafetyLimits | None = None,
+                 dry_run: bool = False, echo=print):
+        self.transport, self.limits, self.dry_run, self._echo = transport, limits, dry_run, echo
+        self.limits = limits or SafetyLimits()
+        self.clipped, self.last_clip = 0, ""  # how many commands a limit changed, and why the last
+        self.hold_reason: str | None = None  # set once the arm holds; moves are refused from then
         self._state, self._state_lock = PiperState(), threading.Lock()
         self._send_lock = threading.RLock()  # one frame group at a time (main thread vs watchdog)
-        self._speed_pct, self._target, self.hold_reason = 0, None, None
-        self._armed = False  # a motion command went out and the watchdog is watching
-        self._last_command_t = self._foreign_t = -math.inf
+        self._speed_pct, self._target, self._armed = 0, None, False  # armed: the watchdog watches
+        self._last_command_t = -math.inf
         self._stop, self._threads = threading.Event(), []
 
     def state(self) -> PiperState:
         with self._state_lock:
-            return PiperState(**{k: (v.copy() if hasattr(v, "copy") else v) for k, v in vars(self._state).items()})
+            return copy.deepcopy(self._state)
 
     def tip(self, st: PiperState | None = None) -> np.ndarray:
         """(6,) measured fingertip pose, base frame."""
@@ -888,7 +879,7 @@ class PiperArm:
         while not self._stop.is_set():
             try:
                 got = self.transport.recv(READ_POLL_S)
-            except Exception as e:  # a pulled adapter: note it, keep trying; staleness trips the watchdog
+            except Exception as e:  # a pulled adapter: note it, keep trying; staleness trips
                 self._state.last_error = f"{type(e).__name__}: {e}"
                 self._stop.wait(READ_POLL_S)
                 continue
@@ -902,7 +893,7 @@ class PiperArm:
             st.counts["frames"] += 1
             if frame.can_id in COMMAND_IDS:
                 st.counts["foreign_commands"] += 1
-                self._foreign_t = t
+                st.arrived["foreign"] = t
                 return
             try:
                 msg = decode(frame)
@@ -911,18 +902,24 @@ class PiperArm:
                 return
             st.counts["decoded" if msg else "unknown"] += 1
             st.shifted_ids |= frame.can_id in SHIFTED_FEEDBACK_IDS
+            previous_t = st.arrived.get(frame.can_id, -math.inf)
+            if msg is not None:
+                st.arrived[frame.can_id] = t
             if isinstance(msg, ArmStatus):
-                st.status, st.status_t = msg, t
+                st.status = msg
             elif isinstance(msg, Part):
-                values, times = (st.ee_pose, st.ee_pose_t) if msg.kind == "ee_pose" else (st.joints, st.joints_t)
-                jump = np.abs(wrap_angle(np.subtract(msg.values, values[msg.first:msg.first + 2]))).max()
-                if msg.kind == "joints" and t - times[msg.first // 2] < 0.1 and jump > self.limits.joint_jump_rad:
-                    st.joint_jump = st.joint_jump or f"J{msg.first + 1}/J{msg.first + 2} feedback jumped {jump:.2f} rad"
-                values[msg.first:msg.first + 2], times[msg.first // 2] = msg.values, t
+                values = st.ee_pose if msg.kind == "ee_pose" else st.joints
+                jump = np.abs(wrap_angle(np.subtract(msg.values, values[msg.first:msg.first + 2])))
+                # a jump across a gap shorter than the staleness limit still counts
+                if (msg.kind == "joints" and t - previous_t <= self.limits.feedback_timeout_s
+                        and jump.max() > self.limits.joint_jump_rad and not st.joint_jump):
+                    st.joint_jump = (f"J{msg.first + 1}/J{msg.first + 2} feedback jumped "
+                                     f"{jump.max():.2f} rad")
+                values[msg.first:msg.first + 2] = msg.values
             elif isinstance(msg, GripperFeedback):
                 st.gripper = msg
-            elif msg:
-                st.low_speed[msg.motor - 1], st.low_speed_t[msg.motor - 1] = msg, t
+            elif msg is not None:
+                st.drivers[msg.motor - 1] = msg
 
     def connect(self, timeout_s: float = 2.0) -> PiperState:
         """Start the reader and watchdog threads; wait for status, pose and joint feedback."""
@@ -932,24 +929,25 @@ class PiperArm:
         deadline = time.monotonic() + timeout_s
         while True:
             st = self.state()
-            missing = [k for k in ("status", "ee_pose", "joints") if st.ages(time.monotonic())[k] == math.inf]
+            ages = st.ages(time.monotonic())
+            missing = [k for k in ("status", "ee_pose", "joints") if ages[k] == math.inf]
             if not missing:
                 return st
             if time.monotonic() > deadline:
-                hint = ("a 0x470 ID offset is set (feedback on 0x2Bx/0x2Cx)" if st.shifted_ids else
-                        "check the arm's power, the CAN-H/CAN-L wiring and the bitrate (1000000)" if not st.counts[
-                            "frames"] else "a teach-input (master) arm reports no joints")
-                raise PiperError(f"no {', '.join(missing)} feedback on {self.transport.name} within {timeout_s} s "
-                                 f"({st.counts['frames']} frames): {hint}; `cansend can0 470#FC00000000000000` makes "
-                                 f"it a normal motion-output arm. {st.last_error}")
+                break
             time.sleep(0.005)
+        hint = ("a 0x470 ID offset is set (feedback on 0x2Bx/0x2Cx)" if st.shifted_ids else
+                "a teach-input (master) arm reports no joints" if st.counts["frames"] else
+                "check the arm's power, the CAN-H/CAN-L wiring and the bitrate (1000000)")
+        raise PiperError(f"no {', '.join(missing)} feedback on {self.transport.name} within "
+                         f"{timeout_s} s ({st.counts['frames']} frames): {hint}; `cansend can0 "
+                         f"470#FC00000000000000` makes it a motion-output arm. {st.last_error}")
 
     def _send_group(self, frames: list[Frame]) -> None:
         """Send frames back to back: no other group in between, no Ctrl-C in the middle."""
         with self._send_lock, _ctrl_c_deferred():
             for frame in frames:
                 if self.dry_run:
-                    self.dry_run_frames.append(frame)
                     self._echo(f"dry-run  {frame}")
                 else:
                     self.transport.send(frame)
@@ -962,86 +960,101 @@ class PiperArm:
         ages, s = st.ages(now), st.status
         for key in ("status", "ee_pose", "joints"):
             if ages[key] > self.limits.feedback_timeout_s:
-                raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old): check the cable and the arm")
+                raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old): check the "
+                                  "cable and the arm")
         if st.joint_jump:
-            raise SafetyError(st.joint_jump + " between frames (the arm's IK flipped near the base axis?)")
+            raise SafetyError(st.joint_jump + " between frames (the IK flipped near the base axis?)")
         for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
-            if not lo - 0.02 <= q <= hi + 0.02:  # 0.02 rad of feedback noise: J2 and J3 rest at their limit
+            if not lo - 0.02 <= q <= hi + 0.02:  # 0.02 rad of noise: J2 and J3 rest at their limit
                 raise SafetyError(f"J{j + 1} reads {math.degrees(q):.1f} deg, beyond its limit "
                                   f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
-            raise SafetyError(f"the arm is under {_name(CTRL_MODE_NAMES, s.ctrl_mode)} control and ignores CAN "
-                              "commands; a teach-input arm needs `cansend can0 470#FC00000000000000`")
-        if now - self._foreign_t < FOREIGN_COMMAND_WINDOW_S:
-            raise SafetyError("another node sends motion commands on this bus (a teach-input arm or another "
-                              "program): unplug it or stop it")
+            raise SafetyError(f"the arm is under {s.describe().split(',')[0]} control and ignores "
+                              "CAN commands; a teach-input arm needs `cansend can0 "
+                              "470#FC00000000000000`")
+        if now - st.arrived.get("foreign", -math.inf) < FOREIGN_COMMAND_WINDOW_S:
+            raise SafetyError("another node sends motion commands on this bus (a teach-input arm "
+                              "or another program): unplug it or stop it")
         if s.arm_status != ARM_NORMAL or s.err_code & 0x3F:
-            raise SafetyError(f"the arm reports {s.describe()}; after a quick stop only a reset (0x150 02: THE ARM "
-                              "DROPS, support it) or a power cycle clears it")
-        if not self.dry_run and (ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not all(st.motors_enabled)):
+            raise SafetyError(f"the arm reports {s.describe()}; after a quick stop only a reset "
+                              "(0x150 02: THE ARM DROPS, support it) or a power cycle clears it")
+        if not self.dry_run and (ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not st.drivers_enabled()):
             raise SafetyError("the drivers are not all reported enabled: enable() first")
         return st
 
     def enable(self, timeout_s: float = 5.0) -> None:
-        """0x471 07 02 every 10 ms until all six drivers report enabled in frames that arrived after we
-        started (the SDK's EnablePiper loop). The gripper is left alone: it may be holding an object."""
+        """0x471 07 02 every 10 ms (as the SDK's EnablePiper) until all six drivers report enabled
+        in frames that arrived after we started. The gripper is left alone: it may hold an object."""
         t0 = time.monotonic()
         while True:
             self._send_group([encode_enable(True)])
             st = self.state()
-            if self.dry_run or (all(st.low_speed_t > t0) and all(st.motors_enabled)):
+            if self.dry_run or (st.ages(t0)["drivers"] < 0 and st.drivers_enabled()):
                 return
-            if st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT or time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check the arm's stop "
-                                 "button, its 24 V supply and `python piper.py status` (a teach-input arm?)")
-            time.sleep(ENABLE_RETRY_S)
+            teach = st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT
+            if teach or time.monotonic() - t0 > timeout_s:
+                raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check "
+                                 "the arm's stop button, its 24 V supply and `python piper.py "
+                                 "status` (a teach-input arm?)")
+            time.sleep(0.01)
 
     def enter_can_control(self, speed_pct: float = 30.0, timeout_s: float = 1.0) -> None:
-        """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both, else PiperError."""
+        """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both."""
         frame, t0 = encode_mode(MOVE_P, speed_pct), time.monotonic()
         self._check_ready()
         while True:
             self._send_group([frame])
             time.sleep(0.05)
             st = self.state()
-            if self.dry_run or (st.status_t > t0 and (st.status.ctrl_mode, st.status.mode_feed) == (CTRL_CAN, MOVE_P)):
+            confirmed = st.ages(t0)["status"] < 0 and st.status[0::2][:2] == (CTRL_CAN, MOVE_P)
+            if self.dry_run or confirmed:
                 break
             if time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the arm did not confirm CAN control in MOVE P within {timeout_s} s (it reports "
-                                 f"{st.status.describe()}): check the teach pendant and `python piper.py status`")
+                raise PiperError(f"the arm did not confirm CAN control in MOVE P within {timeout_s} "
+                                 f"s (it reports {st.status.describe()}): check the teach pendant "
+                                 "and `python piper.py status`")
         self._speed_pct = frame.data[2]
 
-    def move_to_pose(self, pose, gripper_m: float | None = None) -> np.ndarray:
-        """Target the fingertip pose (base frame: xyz m, flange rx ry rz rad) and optionally a gripper
-        opening (m). Waits for the rate limit; returns the pose sent, after limit_target."""
-        time.sleep(max(0.0, self._last_command_t + 1.0 / self.limits.max_rate_hz - time.monotonic()))
+    def move_to_pose(self, pose, gripper_m: float | None = None,
+                     period_s: float = MIN_COMMAND_PERIOD_S) -> np.ndarray:
+        """Target the fingertip pose (base frame: xyz m, flange rx ry rz rad) and optionally a
+        gripper opening (m), no sooner than period_s after the last target (so that a per-step
+        cap is a speed cap). Returns the pose sent, after every check and limit_target."""
+        period_s = max(period_s, MIN_COMMAND_PERIOD_S)
+        time.sleep(max(0.0, self._last_command_t + period_s - time.monotonic()))
         with self._send_lock:
             st = self._check_ready()
             target, notes = limit_target(pose, self.tip(st), self._target, self.limits)
-            frames = [encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(tip_to_flange(target, self.limits.tool_m))]
+            frames = [encode_mode(MOVE_P, self._speed_pct),
+                      *encode_end_pose(tip_to_flange(target, self.limits.tool_m))]
             if gripper_m is not None:
-                frames.append(encode_gripper(min(max(gripper_m, 0.0), GRIPPER_OPEN_M), self.limits.gripper_effort_nm))
+                width = min(max(gripper_m, 0.0), GRIPPER_OPEN_M)
+                frames.append(encode_gripper(width, self.limits.gripper_effort_nm))
             if notes:
                 self.clipped, self.last_clip = self.clipped + 1, "; ".join(notes)
-                log.log(logging.INFO if self.clipped == 1 else logging.DEBUG, "piper: clipped: %s", self.last_clip)
+                level = logging.INFO if self.clipped == 1 else logging.DEBUG
+                log.log(level, "piper: clipped: %s", self.last_clip)
             try:
                 self._send_group(frames)
-            finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know a target went out
+            finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know of it
                 self._last_command_t, self._armed, self._target = time.monotonic(), True, target
         return target
 
     def _hold(self, reason: str, send_target: bool = True) -> None:
-        """Take no more targets; with fresh feedback, target the measured pose (re-anchor) so the arm stops there."""
+        """Take no more targets; with fresh feedback, target the measured pose so the arm stops
+        there (the one target that skips limit_target: it is where the arm already is)."""
         with self._send_lock:
             if self.hold_reason:
                 return
             self.hold_reason, self._armed = reason, False
             log.warning("piper: holding: %s", reason)
             st = self.state()
-            fresh = max(st.ages(time.monotonic())[k] for k in ("status", "ee_pose")) <= self.limits.feedback_timeout_s
-            if send_target and fresh and self._target is not None and st.status.arm_status == ARM_NORMAL:
+            ages = st.ages(time.monotonic())
+            fresh = max(ages["status"], ages["ee_pose"]) <= self.limits.feedback_timeout_s
+            if send_target and fresh and self._target is not None and st.status.arm_status == 0:
                 try:
-                    self._send_group([encode_mode(MOVE_P, self._speed_pct), *encode_end_pose(st.ee_pose)])
+                    self._send_group([encode_mode(MOVE_P, self._speed_pct),
+                                      *encode_end_pose(st.ee_pose)])
                 except Exception as e:
                     log.error("piper: could not send the hold target: %s", e)
 
@@ -1049,7 +1062,7 @@ class PiperArm:
         while not self._stop.wait(WATCHDOG_PERIOD_S):
             try:
                 st, now = self.state(), time.monotonic()
-                stale = max(st.ages(now)[k] for k in ("status", "ee_pose", "joints"))
+                stale = max(v for k, v in st.ages(now).items() if k != "drivers")
                 if not self._armed or self.hold_reason:
                     continue
                 if stale > self.limits.feedback_timeout_s:
@@ -1057,12 +1070,13 @@ class PiperArm:
                 elif st.joint_jump:
                     self._hold(f"watchdog: {st.joint_jump}")
                 elif now - self._last_command_t > self.limits.policy_timeout_s:
-                    self._hold(f"watchdog: no command for {now - self._last_command_t:.2f} s (policy stalled?)")
-            except Exception as e:  # the watchdog must outlive any bug: hold without sending, keep watching
+                    idle = now - self._last_command_t
+                    self._hold(f"watchdog: no command for {idle:.2f} s (policy stalled?)")
+            except Exception as e:  # the watchdog must outlive any bug: hold without sending
                 self._hold(f"watchdog error {type(e).__name__}: {e}", send_target=False)
 
     def stop(self) -> None:
-        """Hold: the measured pose becomes the target (motors stay on); moves are refused from now on."""
+        """Hold: the measured pose becomes the target (motors stay on); moves are refused."""
         self._hold("stop() called")
 
     def close(self) -> None:
@@ -1074,20 +1088,15 @@ class PiperArm:
 
 
 def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
-    """Human-readable feedback, as `python piper.py status` prints it."""
-    c, g = st.counts, st.gripper
-    lines = [f"frames: {c['frames']} ({c['decoded']} decoded, {c['malformed']} malformed, {c['unknown']} unknown, "
-             f"{c['foreign_commands']} from another commander)", f"arm:     {st.status.describe()}",
-             "joints:  " + "  ".join(f"J{j + 1} {math.degrees(v):7.2f}" for j, v in enumerate(st.joints)) + "  deg"]
-    for name, p in (("flange", st.ee_pose), ("tip", flange_to_tip(st.ee_pose, tool_m))):
-        lines.append(f"{name + ':':8s} x {p[0] * 1e3:7.1f}  y {p[1] * 1e3:7.1f}  z {p[2] * 1e3:7.1f} mm   rx "
-                     f"{math.degrees(p[3]):7.2f}  ry {math.degrees(p[4]):7.2f}  rz {math.degrees(p[5]):7.2f} deg")
-    if g:
-        lines.append(f"gripper: {g.width_m * 1e3:.1f} mm, status bits 0x{g.status_bits:02X} (0x40 = enabled)")
-    if any(st.low_speed):
-        lines.append("drivers: " + "  ".join(f"J{j + 1} {'on ' if on else 'off'}" for j, on in enumerate(st.motors_enabled))
-                     + f"  status bits {[f'0x{m.status_bits:02X}' for m in st.low_speed if m]}")
-    return "\n".join(lines)
+    """The decoded feedback as `python piper.py status` prints it (poses in mm and deg)."""
+    def pose(p):
+        return f"x y z {np.round(p[:3] * 1e3, 1).tolist()} mm, rx ry rz " \
+               f"{np.round(np.degrees(p[3:]), 2).tolist()} deg"
+    return "\n".join([f"arm:     {st.status.describe()}",
+                      f"joints:  {np.round(np.degrees(st.joints), 2).tolist()} deg",
+                      f"flange:  {pose(st.ee_pose)}", f"tip:     {pose(flange_to_tip(st.ee_pose, tool_m))}",
+                      f"gripper: {st.gripper}", *(f"driver:  {m}" for m in st.drivers),
+                      f"frames:  {dict(st.counts)}"])
 
 
 # =================================================================================================
@@ -1095,7 +1104,6 @@ def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
 # =================================================================================================
 class BlankCamera:
     """Black frames, for --sim and dry runs without cameras."""
-    name = "blank"
 
     def read(self) -> np.ndarray:
         return np.zeros((480, 640, 3), np.uint8)  # (H, W, 3) uint8 RGB
@@ -1105,8 +1113,8 @@ class BlankCamera:
 
 
 class OpenCVCamera:
-    """A V4L2 / OpenCV capture with its mode set and checked: width x height, FOURCC, a one-frame buffer
-    (the default queue of ~4 frames adds ~100 ms of lag). read() gives (H, W, 3) uint8 RGB."""
+    """A V4L2 / OpenCV capture with its mode set and checked: width x height, FOURCC, a one-frame
+    buffer (the default queue of ~4 frames adds ~100 ms of lag). read() gives (H, W, 3) RGB."""
 
     def __init__(self, source: str, width: int = 640, height: int = 480, fourcc: str = "MJPG"):
         try:
@@ -1122,12 +1130,13 @@ class OpenCVCamera:
         if not self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1) or self._cap.get(cv2.CAP_PROP_BUFFERSIZE) != 1:
             log.warning("piper: camera %s keeps its own frame queue (lag up to ~100 ms)", source)
         ok, bgr = self._cap.read()
-        if not ok or bgr is None:  # /dev/video1, /dev/video3 ... are often metadata nodes without frames
-            raise PiperError(f"camera {source!r} delivers no frames (a metadata node? `v4l2-ctl --list-devices` "
-                             "lists the capture node of each camera first)")
+        if not ok or bgr is None:  # /dev/video1, /dev/video3 ... are often metadata nodes
+            raise PiperError(f"camera {source!r} delivers no frames (a metadata node? "
+                             "`v4l2-ctl --list-devices` lists each camera's capture node first)")
         if bgr.shape[:2] != (height, width):
-            raise PiperError(f"camera {source!r} gives {bgr.shape[1]}x{bgr.shape[0]}, not {width}x{height} {fourcc}: "
-                             f"pick a mode from `v4l2-ctl -d {source} --list-formats-ext`")
+            raise PiperError(f"camera {source!r} gives {bgr.shape[1]}x{bgr.shape[0]}, not "
+                             f"{width}x{height} {fourcc}: pick a mode from "
+                             f"`v4l2-ctl -d {source} --list-formats-ext`")
 
     def read(self) -> np.ndarray:
         ok, bgr = self._cap.read()
@@ -1140,7 +1149,7 @@ class OpenCVCamera:
 
 
 def square_resize(image: np.ndarray, size: int) -> np.ndarray:
-    """(H, W, 3) uint8 -> (size, size, 3) uint8: centre square crop, then nearest-neighbour resize."""
+    """(H, W, 3) uint8 -> (size, size, 3) uint8: centre square crop, nearest-neighbour resize."""
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3:
         raise PiperError(f"camera frame must be (H, W, 3), got {img.shape}")
@@ -1151,60 +1160,59 @@ def square_resize(image: np.ndarray, size: int) -> np.ndarray:
 
 
 def load_policy(ckpt: str, device: str = "cpu"):
-    """acvla.load_policy(ckpt, device) -> .image_size, .act(obs, instruction) -> (7,), .reset(), .control_hz."""
+    """acvla.load_policy(ckpt, device) -> .image_size, .control_hz, .act(obs, instruction) -> (7,)."""
     if ckpt == "demo":
         return DemoPolicy()
     try:
         import acvla  # lazily: status, ready and estop need no torch
     except ImportError as e:
-        raise PiperError(f"cannot import acvla.py ({e}): run from the repository root with its requirements") from e
+        raise PiperError(f"cannot import acvla.py ({e}): run from the repository root with its "
+                         "requirements") from e
     if not hasattr(acvla, "load_policy"):
         raise PiperError("acvla.py has no load_policy(ckpt, device): update your checkout")
     return acvla.load_policy(ckpt, device=device)
 
 
 class DemoPolicy:
-    """--ckpt demo: a 1 cm circle in the table plane, 40 steps per turn, open then closed each half turn."""
+    """--ckpt demo: a 1 cm circle in the table plane, 40 steps a turn, open then closed each half."""
     image_size, control_hz = 64, 20
 
     def __init__(self):
         self.k = 0
 
-    def reset(self) -> None:
-        self.k = 0
-
     def act(self, obs: dict, instruction: str) -> np.ndarray:
         a0, a1 = 2 * math.pi * self.k / 40, 2 * math.pi * (self.k + 1) / 40
+        grip = -1.0 if self.k % 40 < 20 else 1.0
         self.k += 1
-        return np.array([0.01 * (math.cos(a1) - math.cos(a0)), 0.01 * (math.sin(a1) - math.sin(a0)), 0, 0, 0, 0,
-                         -1.0 if (self.k - 1) % 40 < 20 else 1.0], np.float32)
+        dx, dy = 0.01 * (math.cos(a1) - math.cos(a0)), 0.01 * (math.sin(a1) - math.sin(a0))
+        return np.array([dx, dy, 0, 0, 0, 0, grip], np.float32)
 
 
-def step_target(target_w, action, rate_hz: float, max_speed_m_s: float, max_rot_speed: float,
+def step_target(target, action, rate_hz: float, max_speed_m_s: float, max_rot_speed: float,
                 free_rotation: bool) -> tuple[np.ndarray, float]:
-    """Held target (6,) world + action (7,) -> (next held target, gripper opening m), as the simulator's
-    step: target += delta, here at most max_speed / rate (m, Euclidean) and max_rot_speed / rate (rad,
-    per angle; 0 unless free_rotation, since the demos hold the gripper pointing down). The simulator
-    closes the gripper for grip > 0, else opens it."""
+    """Held target (6,) + action (7,) -> (next held target, gripper opening m), as the simulator's
+    step: target += delta, here at most max_speed / rate (m, Euclidean) and max_rot_speed / rate
+    (rad, per angle; none unless free_rotation: the demos hold the gripper pointing down). The
+    simulator closes the gripper for grip > 0, else opens it."""
     a = np.asarray(action, dtype=float).reshape(-1)
     if a.shape != (7,) or not np.all(np.isfinite(a)):
         raise SafetyError(f"the policy returned {a.tolist()}, not 7 finite numbers")
-    d, cap = a[:3], max_speed_m_s / rate_hz
-    d = d * min(1.0, cap / max(float(np.linalg.norm(d)), 1e-12))
-    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz) if free_rotation else np.zeros(3)
-    return np.r_[target_w[:3] + d, target_w[3:] + rot], (0.0 if a[6] > 0 else GRIPPER_OPEN_M)
+    cap = max_speed_m_s / rate_hz
+    d = a[:3] * min(1.0, cap / max(float(np.linalg.norm(a[:3])), 1e-12))
+    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz) * free_rotation
+    return np.r_[target[:3] + d, wrap_angle(target[3:] + rot)], (0.0 if a[6] > 0 else GRIPPER_OPEN_M)
 
 
 @dataclass
 class RunConfig:
     """How the loop maps the policy onto the arm (validated by the CLI)."""
     world_yaw_rad: float = math.pi / 2  # rotation about z from the world frame to the base frame
-    world_origin_m: tuple = (0.35, 0.0, 0.0)  # the world origin in the base frame (z = the table top)
+    world_origin_m: tuple = (0.35, 0.0, 0.0)  # the world origin in the base frame (z = table top)
     ready_w: tuple = SIM_HOME_W  # fingertip ready point, world frame, gripper pointing down
     rate_hz: float = 20.0  # steps per second: the checkpoint's control rate
     max_speed_m_s: float = 0.15  # fingertip speed cap (the demos cruise at 0.3-0.4 m/s)
     max_rot_speed: float = 0.5  # rad/s, with free_rotation
-    free_rotation: bool = False  # apply the policy's rotation outputs (noise for demos without rotation)
+    free_rotation: bool = False  # apply the policy's rotation outputs (noise for demos without)
     speed_pct: float = 30.0  # the PIPER's own speed percent in MOVE P
 
 
@@ -1217,60 +1225,66 @@ def at_pose(arm: PiperArm, pose_b, tol_m: float = 0.005, tol_rad: float = 0.05) 
     return bool(np.linalg.norm(d[:3]) <= tol_m and np.abs(wrap_angle(d[3:])).max() <= tol_rad)
 
 
-def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: float = 30.0, echo=print) -> None:
-    """Stream a straight line (every guard on) from the measured fingertip pose to the ready pose at
-    speed_m_s, then wait until the arm reports it there (5 mm, 3 deg) and at target; else PiperError."""
+def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: float = 30.0,
+             echo=print) -> None:
+    """Stream a straight line, every guard on, from the measured fingertip pose to the ready pose
+    at speed_m_s (and speed_m_s / tool_m rad/s: the flange end of the tool no faster), then wait
+    until the arm reports it there (5 mm, 3 deg) and at target. One far MOVE P target instead
+    would leave the path to the arm's planner, unchecked against the box and the keep-out."""
     goal = ready_pose_b(cfg)
-    limit_target(goal, goal, None, arm.limits)  # the ready pose itself must pass the keep-out
-    if not (np.all(goal[:3] >= arm.limits.box_min_m) and np.all(goal[:3] <= arm.limits.box_max_m)):
-        raise PiperError(f"the ready fingertip {np.round(goal[:3], 3).tolist()} m (base) is outside the box")
+    if limit_target(goal, goal, None, arm.limits)[1]:  # (the keep-out raises)
+        raise PiperError(f"the ready fingertip {np.round(goal[:3], 3).tolist()} m (base) is outside "
+                         "the box")
     arm.enable()
     arm.enter_can_control(cfg.speed_pct)
-    start, deadline = arm.tip(), time.monotonic() + timeout_s
-    n = max(1, int(math.ceil(np.linalg.norm(goal[:3] - start[:3]) / speed_m_s * 20)))  # 20 Hz steps
-    dang = wrap_angle(goal[3:] - start[3:])
-    echo(f"ready: {np.linalg.norm(goal[:3] - start[:3]) * 1e3:.0f} mm in {n / 20:.1f} s")
-    for k in range(1, n + 1):
-        arm.move_to_pose(np.r_[start[:3] + (goal[:3] - start[:3]) * k / n, start[3:] + dang * k / n])
-        time.sleep(0.05)
-    while not arm.dry_run and not (at_pose(arm, goal) and arm.state().status.motion_status == 0):
+    target, deadline = arm.tip(), time.monotonic() + timeout_s
+    echo(f"ready: {np.linalg.norm(goal[:3] - target[:3]) * 1e3:.0f} mm to go at {speed_m_s} m/s")
+    while True:
+        delta = np.r_[goal[:3] - target[:3], wrap_angle(goal[3:] - target[3:])]
+        there = not arm.dry_run and at_pose(arm, goal) and arm.state().status.motion_status == 0
+        if np.abs(delta).max() < 1e-9 and (arm.dry_run or there):
+            break
         if time.monotonic() > deadline:
-            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s (fingertip at "
-                             f"{np.round(arm.tip()[:3], 3).tolist()} m)")
-        arm.move_to_pose(goal)  # keeps the watchdog fed while the arm settles
-        time.sleep(0.05)
-    echo(f"ready: fingertip at {np.round(arm.tip()[:3] * 1e3, 1).tolist()} mm (base frame), "
+            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s (fingertip "
+                             f"at {np.round(arm.tip()[:3], 3).tolist()} m)")
+        rot_speed = speed_m_s / max(arm.limits.tool_m, 0.05)
+        target = step_target(target, [*delta, 0.0], 20.0, speed_m_s, rot_speed, True)[0]
+        arm.move_to_pose(target, period_s=0.05)  # 20 Hz; once there, it feeds the watchdog
+    echo(f"ready: fingertip at {np.round(goal[:3] * 1e3, 1).tolist()} mm (base frame), "
          + ("not confirmed: a dry run moves nothing" if arm.dry_run else "confirmed"))
 
 
 def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cfg: RunConfig,
                max_steps: int | None = None, echo=print) -> int:
-    """From the ready pose, at cfg.rate_hz: observe, act, step the held target, send it. Returns the
-    steps done; any exit (the end, an error, Ctrl-C) holds the arm; it stays enabled."""
+    """From the ready pose, at cfg.rate_hz: observe, act, step the held target, send it. Returns
+    the steps done; any exit (the end, an error, Ctrl-C) holds the arm; it stays enabled."""
     origin, yaw, size = np.asarray(cfg.world_origin_m), cfg.world_yaw_rad, int(policy.image_size)
     if not arm.dry_run and not at_pose(arm, ready_pose_b(cfg)):
-        raise PiperError(f"the fingertip {np.round(arm.tip()[:3], 3).tolist()} m is not at the ready pose: run "
-                         "`python piper.py ready` (same flags) first")
+        raise PiperError(f"the fingertip {np.round(arm.tip()[:3], 3).tolist()} m is not at the "
+                         "ready pose: run `python piper.py ready` (same flags) first")
     arm.enable()
     arm.enter_can_control(cfg.speed_pct)
     target_w = base_to_world(arm.tip(), yaw, origin)  # the held target starts at the measured pose
-    step, next_t = 0, time.monotonic()
+    period, step, next_t = 1.0 / cfg.rate_hz, 0, time.monotonic()
     try:
         while max_steps is None or step < max_steps:
             st = arm.state()
-            obs = {"third": square_resize(third_cam.read(), size), "wrist": square_resize(wrist_cam.read(), size),
+            obs = {"third": square_resize(third_cam.read(), size),
+                   "wrist": square_resize(wrist_cam.read(), size),
                    "ee_pose": base_to_world(arm.tip(st), yaw, origin).astype(np.float32),
                    "gripper": np.float32(st.gripper.width_m if st.gripper else 0.0)}
-            target_w, width = step_target(target_w, policy.act(obs, instruction), cfg.rate_hz, cfg.max_speed_m_s,
-                                          cfg.max_rot_speed, cfg.free_rotation)
-            sent = arm.move_to_pose(world_to_base(target_w, yaw, origin), gripper_m=width)
-            target_w = np.r_[base_to_world(sent, yaw, origin)[:3], target_w[3:]]  # a clip sticks, as in the sim
+            target_w, width = step_target(target_w, policy.act(obs, instruction), cfg.rate_hz,
+                                          cfg.max_speed_m_s, cfg.max_rot_speed, cfg.free_rotation)
+            # period_s: a late step never follows its predecessor sooner than a period (speed cap)
+            sent = arm.move_to_pose(world_to_base(target_w, yaw, origin), width, period_s=period)
+            target_w = np.r_[base_to_world(sent, yaw, origin)[:3], target_w[3:]]  # a clip sticks
             step += 1
-            if step == 1 or step % int(cfg.rate_hz) == 0:
-                echo(f"step {step:5d}  tip {np.round(sent[:3] * 1e3, 1).tolist()} mm  gripper {width * 1e3:.0f} mm  "
-                     f"clipped {arm.clipped}{f' (last: {arm.last_clip})' if arm.clipped else ''}")
-            next_t += 1.0 / cfg.rate_hz
-            if time.monotonic() - next_t > 1.0 / cfg.rate_hz:  # slower than the rate: do not catch up
+            if step == 1 or step % max(1, round(cfg.rate_hz)) == 0:
+                clip = f" (last: {arm.last_clip})" if arm.clipped else ""
+                echo(f"step {step:5d}  tip {np.round(sent[:3] * 1e3, 1).tolist()} mm  gripper "
+                     f"{width * 1e3:.0f} mm  clipped {arm.clipped}{clip}")
+            next_t += period
+            if time.monotonic() - next_t > period:  # slower than the rate: do not catch up
                 log.warning("piper: step %d is late; the policy is slower than --rate", step)
                 next_t = time.monotonic()
             time.sleep(max(0.0, next_t - time.monotonic()))
@@ -1297,29 +1311,32 @@ def open_bus(args) -> tuple[Transport, SimPiper | None]:
     return PythonCanBus(interface, channel), None
 
 
-def limits_and_config(args) -> tuple[SafetyLimits, RunConfig]:
-    """Flags -> validated limits and run config; a real run needs an explicit box above the table."""
-    real = not (args.sim or getattr(args, "dry_run", False))
-    if real and not args.workspace:
-        raise PiperError("a real run needs --workspace XMIN XMAX YMIN YMAX ZMIN ZMAX: the box the fingertip must stay "
-                         "in, base frame, m (README: Real arm)")
+def limits_and_config(args) -> tuple[SafetyLimits, RunConfig | None]:
+    """Flags -> validated limits and run config; a real move needs an explicit box above the table."""
+    if args.command == "status":
+        return SafetyLimits(tool_m=args.tool_m), None
+    if not (args.sim or args.dry_run or args.workspace):
+        raise PiperError("a real run needs --workspace XMIN XMAX YMIN YMAX ZMIN ZMAX: the box the "
+                         "fingertip must stay in, base frame, m (README: Real arm)")
     box = args.workspace or SIM_BOX_B
     if box[4] < args.table_z:
-        raise PiperError(f"--workspace ZMIN {box[4]} m reaches below the table plane --table-z {args.table_z} m")
+        raise PiperError(f"--workspace ZMIN {box[4]} m reaches below the table plane --table-z "
+                         f"{args.table_z} m")
     limits = SafetyLimits(box[0::2], box[1::2], tool_m=args.tool_m, keepout_m=args.keepout_m,
-                          joint_jump_rad=math.radians(args.joint_jump_deg), policy_timeout_s=args.policy_timeout,
-                          gripper_effort_nm=args.gripper_effort)
-    cfg = RunConfig(math.radians(args.world_yaw_deg), (*args.world_xy, args.table_z), tuple(args.ready),
-                    speed_pct=args.speed)
+                          joint_jump_rad=math.radians(args.joint_jump_deg),
+                          policy_timeout_s=args.policy_timeout, gripper_effort_nm=args.gripper_effort)
+    cfg = RunConfig(math.radians(args.world_yaw_deg), (*args.world_xy, args.table_z),
+                    tuple(args.ready), speed_pct=args.speed)
     return limits, cfg
 
 
 def _with_arm(args, body) -> int:
-    """Open the bus and a PiperArm, run body(arm, limits, cfg), close everything; Ctrl-C or SIGTERM holds, 130."""
-    limits, cfg = limits_and_config(args) if args.command != "status" else (SafetyLimits(), None)
+    """Open the bus and a PiperArm, run body(arm, cfg), close everything; Ctrl-C or SIGTERM holds
+    the arm and returns 130."""
+    limits, cfg = limits_and_config(args)
     transport, sim = open_bus(args)
-    arm = PiperArm(transport, limits, dry_run=getattr(args, "dry_run", False))
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill PID` holds, like Ctrl-C
+    arm = PiperArm(transport, limits, dry_run=args.dry_run)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill PID` holds too
     try:
         arm.connect(timeout_s=args.timeout)
         return body(arm, cfg) or 0
@@ -1336,7 +1353,7 @@ def _with_arm(args, body) -> int:
 
 def cmd_status(args) -> int:
     def body(arm, cfg):
-        deadline = time.monotonic() + DRIVER_INFO_TIMEOUT_S  # the slow driver frames may lag behind
+        deadline = time.monotonic() + DRIVER_INFO_TIMEOUT_S  # the slow driver frames may lag
         while arm.state().ages(time.monotonic())["drivers"] == math.inf and time.monotonic() < deadline:
             time.sleep(0.01)
         print(f"PIPER on {arm.transport.name}\n{format_state(arm.state(), args.tool_m)}")
@@ -1355,28 +1372,32 @@ def cmd_ready(args) -> int:
 def cmd_run(args) -> int:
     if args.steps < 0:
         raise PiperError(f"--steps must be >= 0 (0: until Ctrl-C), got {args.steps}")
-    limits_and_config(args)  # the box and frame flags first: refused before a checkpoint or camera is opened
-    policy = load_policy(args.ckpt, args.device)  # before touching the arm: a bad checkpoint fails fast
-    rate = float(getattr(policy, "control_hz", 20) if args.rate is None else args.rate)
-    if not 0 < rate <= 50:
-        raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (the policy was trained at "
-                         f"{getattr(policy, 'control_hz', 20)} Hz)")
     if not (0 < args.max_speed <= 0.5 and 0 < args.max_rot_speed <= 2.0):
         raise PiperError("--max-speed must be in (0, 0.5] m/s and --max-rot-speed in (0, 2] rad/s")
+    limits_and_config(args)  # the box and frame flags first, before a checkpoint or camera opens
+    policy = load_policy(args.ckpt, args.device)  # before touching the arm: a bad one fails fast
+    trained_hz = getattr(policy, "control_hz", 20)
+    rate = float(trained_hz if args.rate is None else args.rate)
+    if not 0 < rate <= 50:
+        raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (the policy was trained at "
+                         f"{trained_hz} Hz)")
     cams = []
     for flag, src in (("--third-cam", args.third_cam), ("--wrist-cam", args.wrist_cam)):
         if src is None and not (args.sim or args.dry_run):
-            raise PiperError(f"a real run needs {flag} (an index or /dev/v4l/by-id/... path; `v4l2-ctl --list-devices`)")
+            raise PiperError(f"a real run needs {flag} (an index or /dev/v4l/by-id/... path; "
+                             "`v4l2-ctl --list-devices`)")
         cams.append(BlankCamera() if src in (None, "blank") else
                     OpenCVCamera(src, args.cam_width, args.cam_height, args.cam_format))
 
     def body(arm, cfg):
-        cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed, cfg.free_rotation = \
-            rate, args.max_speed, args.max_rot_speed, args.free_rotation
-        print(f"PIPER on {arm.transport.name}{' (dry run: frames are printed, not sent)' if args.dry_run else ''}; "
-              f"{rate:g} Hz, tip <= {args.max_speed} m/s, box {arm.limits.box_min_m}..{arm.limits.box_max_m} m.\n"
-              f"Stop: Ctrl-C here or `kill -INT {os.getpid()}` (holds); `piper.py estop` on SocketCAN (the arm sinks).")
-        steps = run_policy(arm, policy, args.instruction, cams[0], cams[1], cfg, max_steps=args.steps or None)
+        cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed = rate, args.max_speed, args.max_rot_speed
+        cfg.free_rotation = args.free_rotation
+        print(f"PIPER on {arm.transport.name}{' (dry run: frames are printed, not sent)' * args.dry_run};"
+              f" {rate:g} Hz, tip <= {args.max_speed} m/s, box {arm.limits.box_min_m}.."
+              f"{arm.limits.box_max_m} m.\nStop: Ctrl-C here or `kill -INT {os.getpid()}` (holds); "
+              "`piper.py estop` on SocketCAN (the arm sinks).")
+        steps = run_policy(arm, policy, args.instruction, cams[0], cams[1], cfg,
+                           max_steps=args.steps or None)
         print(f"done after {steps} steps; the arm holds its pose, motors on.")
     try:
         return _with_arm(args, body)
@@ -1386,11 +1407,15 @@ def cmd_run(args) -> int:
 
 
 def cmd_estop(args) -> int:
+    if args.dry_run:
+        print(f"dry-run  {encode_estop()}")
+        return 0
     transport, sim = open_bus(args)
     try:
         transport.send(encode_estop())
-        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly (damped, not holding): "
-              "support it. Only a reset (0x150 02, the arm drops) or a power cycle clears it.")
+        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly (damped, "
+              "not holding): support it. Only a reset (0x150 02, the arm drops) or a power cycle "
+              "clears it.")
     finally:
         transport.close()
         if sim:
@@ -1400,17 +1425,18 @@ def cmd_estop(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piper.py", description=__doc__.split("\n")[0],
-                                     epilog="Try --sim first; add --dry-run on the real arm before the first run.")
+                                     epilog="Try --sim first; add --dry-run on the real arm first.")
     sub = parser.add_subparsers(dest="command", required=True)
     F = float
-    common = [("--slcan-delay", F, 2.0, "s to wait after opening an slcan port (adapters that reset on open: 2; a CANable: 0)"),
+    common = [("--slcan-delay", F, 2.0, "s to wait after opening an slcan port (adapters that reset "
+                                        "on open: 2; a CANable: 0)"),
               ("--timeout", F, 2.0, "s to wait for feedback"),
               ("--tool-m", F, TOOL_M, "flange -> fingertip point along the flange z axis, m")]
-    arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the box may not reach "
-                                  "below it; the world frame's z = 0"),
-           ("--world-yaw-deg", F, 90.0, "rotation about z from the simulator's world frame to the base frame, deg"),
+    arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the box "
+                                 "may not reach below it; the world frame's z = 0"),
+           ("--world-yaw-deg", F, 90.0, "rotation about z from the sim's world frame to the base, deg"),
            ("--keepout-m", F, 0.12, "keep the wrist centre this far from the base axis, m"),
-           ("--joint-jump-deg", F, 17.0, "hold when a joint's feedback jumps more than this between frames, deg"),
+           ("--joint-jump-deg", F, 17.0, "hold when a joint's feedback jumps more than this, deg"),
            ("--speed", F, 30.0, "PIPER speed percent in MOVE P, 0..100"),
            ("--policy-timeout", F, 1.0, "watchdog: hold if no command for this long, s"),
            ("--gripper-effort", F, 1.0, "gripper effort limit, N*m (0..5)"),
@@ -1421,36 +1447,43 @@ def build_parser() -> argparse.ArgumentParser:
            ("--steps", int, 0, "stop after this many steps (0: until Ctrl-C)"),
            ("--max-speed", F, 0.15, "fingertip speed cap, m/s, at any --rate"),
            ("--max-rot-speed", F, 0.5, "rotation speed cap with --free-rotation, rad/s"),
-           ("--third-cam", str, None, "third-person camera: index or device path (required on a real run)"),
-           ("--wrist-cam", str, None, "wrist camera: index or device path (required on a real run)"),
-           ("--cam-width", int, 640, "camera frame width, pixels"), ("--cam-height", int, 480, "camera frame height, pixels"),
+           ("--third-cam", str, None, "third-person camera: index or device path (real run: needed)"),
+           ("--wrist-cam", str, None, "wrist camera: index or device path (real run: needed)"),
+           ("--cam-width", int, 640, "camera frame width, pixels"),
+           ("--cam-height", int, 480, "camera frame height, pixels"),
            ("--cam-format", str, "MJPG", "camera FOURCC, e.g. MJPG or YUYV")]
-    for name, func, text, flags in (("status", cmd_status, "print the decoded feedback once", common),
-                                    ("ready", cmd_ready, "move slowly to the ready pose and confirm it", common + arm),
-                                    ("run", cmd_run, "run a trained policy from the ready pose", common + arm + run),
-                                    ("estop", cmd_estop, "quick stop (0x150 01): the arm sinks, it does not hold", common)):
+    for name, func, text, flags in (
+            ("status", cmd_status, "print the decoded feedback once", common),
+            ("ready", cmd_ready, "move slowly to the ready pose and confirm it", common + arm),
+            ("run", cmd_run, "run a trained policy from the ready pose", common + arm + run),
+            ("estop", cmd_estop, "quick stop (0x150 01): the arm sinks, it does not hold", common)):
         p = sub.add_parser(name, help=text, description=text)
         p.set_defaults(func=func)
         g = p.add_mutually_exclusive_group(required=True)
         g.add_argument("--can", metavar="IFACE", help="SocketCAN interface, e.g. can0 (Linux)")
         g.add_argument("--slcan", metavar="PORT", help="slcan serial adapter, e.g. /dev/ttyACM0")
-        g.add_argument("--python-can", metavar="INTERFACE:CHANNEL", help="any python-can bus, e.g. pcan:PCAN_USBBUS1")
-        g.add_argument("--sim", action="store_true", help="a simulated PIPER on an in-memory bus, at the ready pose")
+        g.add_argument("--python-can", metavar="INTERFACE:CHANNEL",
+                       help="any python-can bus, e.g. pcan:PCAN_USBBUS1")
+        g.add_argument("--sim", action="store_true", help="a simulated PIPER at the ready pose")
+        p.add_argument("--dry-run", action="store_true",
+                       help="print the frames instead of sending them (status sends none)")
         for flag, kind, default, help_text in flags:
             p.add_argument(flag, type=kind, default=default, help=help_text)
         if flags is common:
             continue
-        p.add_argument("--dry-run", action="store_true", help="print the frames instead of sending them")
-        p.add_argument("--workspace", type=F, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
+        p.add_argument("--workspace", type=F, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX",
+                                                                 "ZMIN", "ZMAX"),
                        help=f"fingertip box, base frame, m; required on a real arm (else {SIM_BOX_B})")
         p.add_argument("--world-xy", type=F, nargs=2, default=(0.35, 0.0), metavar=("X", "Y"),
                        help="the world origin (the simulator's table centre) in the base frame, m")
         p.add_argument("--ready", type=F, nargs=3, default=SIM_HOME_W, metavar=("X", "Y", "Z"),
-                       help="ready fingertip point, world frame, m, gripper down (default: the demos' start)")
+                       help="ready fingertip point, world frame, m, gripper down (default: the "
+                            "demos' start)")
         if name == "run":
-            p.add_argument("--ckpt", required=True, help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
-            p.add_argument("--free-rotation", action="store_true", help="apply the policy's rotations (default: the "
-                           "ready orientation is kept, as in the demos)")
+            p.add_argument("--ckpt", required=True,
+                           help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
+            p.add_argument("--free-rotation", action="store_true",
+                           help="apply the policy's rotations (default: keep the ready orientation)")
     return parser
 
 
