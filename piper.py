@@ -1,48 +1,35 @@
 """piper.py: drive a real AgileX PIPER arm over CAN with a trained AC-VLA policy, safely.
 
-The paper's real-world results (Sec. 4.4, "Evaluation on Real-World Scene") run on a 6-DoF PIPER
-arm with a wrist camera and a third-person camera. This file runs a policy trained here on your own
-PIPER with the standard library and numpy: no vendor SDK, no ROS. The wire format follows AgileX's
-SDK (piper_sdk 0.6.2, protocol "V2", firmware >= V1.5-2).
+The paper's real-world runs (Sec. 4.4) use a 6-DoF PIPER with a wrist and a third-person camera.
+This drives your own PIPER with the standard library and numpy (no vendor SDK, no ROS); the wire
+format follows AgileX's piper_sdk 0.6.2 (protocol "V2", firmware >= V1.5-2). Tests:
+`python -m pytest -q test_acvla.py -k piper`.
 
-Without hardware first (CPU only, seconds each; the simulated arm starts at the ready pose):
-
-    python piper.py status --sim
-    python piper.py run --sim --ckpt demo --steps 40             # a built-in demo policy
-    python piper.py run --sim --ckpt demo --steps 3 --dry-run    # print the frames, send nothing
-
-On the arm (bring the CAN interface up once per boot; the PIPER talks at 1 Mbit/s):
-
-    sudo ip link set can0 up type can bitrate 1000000
-    python piper.py status --can can0                            # decoded feedback, once
+    python piper.py status --sim                               # CPU only, the simulated arm
+    python piper.py run --sim --ckpt demo --steps 40           # a built-in demo policy
+    python piper.py run --sim --ckpt demo --steps 3 --dry-run  # print the frames, send nothing
+    sudo ip link set can0 up type can bitrate 1000000          # the real arm, once per boot
     python piper.py ready --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30
     python piper.py run --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30 --ckpt CKPT \\
         --instruction "put the banana on the plate" --third-cam /dev/video0 --wrist-cam /dev/video2
-    python piper.py estop --can can0         # from a second terminal: THE ARM SINKS, no hold
+    python piper.py estop --can can0       # from a second terminal: THE ARM SINKS, no hold
 
-Tests: python -m pytest -q test_acvla.py -k piper
+One control step, at the checkpoint's rate (20 Hz):
 
-One control step, at the checkpoint's control rate (20 Hz):
-
-    cameras + feedback -> obs: images, fingertip pose and gripper opening in the sim's world frame
+    cameras + feedback -> obs: images, fingertip pose, gripper opening (the sim's world frame)
       -> policy.act(obs, instruction) -> a (7,) = [dx dy dz m, drx dry drz rad, g (> 0 closed)]
-      -> held target (as the simulator): tip_w += a[:3], |step| <= max_speed / rate;
-         rpy kept unless --free-rotation
+      -> held target: tip_w += a[:3], |step| <= max_speed / rate; rpy kept unless --free-rotation
       -> world -> base: tip_b = Rz(yaw) tip_w + origin, R_flange = Rz(yaw) R(rpy_w) Rx(pi)
       -> limit_target: within max_lead of the measured tip, in the box, wrist out of the keep-out
-      -> refused (the arm holds) on: stale feedback, a joint beyond its limit or jumping, an
-         error state, drivers off, another commander on the bus; the watchdog also on a stall
+      -> refused (the arm holds) on stale feedback, a joint beyond its limit or jumping, an error
+         state, drivers off, another commander; the watchdog holds on the same and on a stall
       -> one group Ctrl-C cannot cut: 0x151 mode, 0x152-0x154 flange = tip - R z tool, 0x159
 
-Units: metres, radians, N*m, seconds (time.monotonic()). The wire uses 0.001 mm, 0.001 degree
-and 0.001 N*m in big-endian int32/int16 fields; an out-of-range value is an error, never a
-silent wrap. Poses are (x, y, z, rx, ry, rz) with R = Rz(rz) @ Ry(ry) @ Rx(rx), in the
-simulator and on the arm.
-
-Stopping (README "Stopping"): Ctrl-C or `kill -INT PID` holds the measured pose, motors on, exit
-130. A quick stop (`estop`, 0x150 01) does NOT hold: the arm sinks slowly under damping (SDK demo
-README; piper_sdk issue 66). "Resume" (0x150 02) removes motor power and drops the arm: never
-sent here.
+Units: m, rad, N*m, s (time.monotonic()); the wire has 0.001 mm, 0.001 deg, 0.001 N*m, big-endian,
+and a value out of range is an error, never a wrap. Poses are (x, y, z, rx, ry, rz), R = Rz Ry Rx.
+Ctrl-C or `kill -INT PID` holds the measured pose, motors on, exit 130. A quick stop (0x150 01)
+does NOT hold: the arm sinks under damping (piper_sdk issue 66). "Resume" (0x150 02) removes motor
+power and drops the arm: never sent here.
 """
 
 from __future__ import annotations
@@ -64,7 +51,7 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -73,23 +60,20 @@ log = logging.getLogger("piper")
 # =================================================================================================
 # 1. Constants
 # =================================================================================================
-PIPER_BITRATE = 1_000_000  # bit/s, classic CAN, 11-bit IDs, DLC always 8, big-endian fields
-ID_MOTION_CTRL_1 = 0x150  # B0: 0x01 quick stop (the arm sinks), 0x02 "resume" (the arm drops)
+PIPER_BITRATE = 1_000_000  # bit/s, classic CAN, 11-bit IDs, DLC always 8
 ID_MODE = 0x151  # control mode, move mode, speed %, MIT flag, dwell, installation
 ID_END_POSE = (0x152, 0x153, 0x154)  # flange target X,Y / Z,RX / RY,RZ
 ID_JOINTS = (0x155, 0x156, 0x157)  # joint target J1,J2 / J3,J4 / J5,J6
 ID_GRIPPER = 0x159  # gripper width, effort, enable code
-ID_MASTER_SLAVE = 0x470  # teach-input (master) vs motion-output arm, ID offsets
 ID_ENABLE = 0x471  # motor enable / disable
-ID_ARM_STATUS = 0x2A1
+ID_ARM_STATUS, ID_GRIPPER_FB = 0x2A1, 0x2A8
 ID_END_POSE_FB = (0x2A2, 0x2A3, 0x2A4)  # same layout as 0x152-0x154
 ID_JOINTS_FB = (0x2A5, 0x2A6, 0x2A7)  # same layout as 0x155-0x157
-ID_GRIPPER_FB = 0x2A8
-ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260: volts, temps, enabled bit
-# Only a commander sends these: hearing one means a teach-input arm or another program is on the bus.
-COMMAND_IDS = frozenset(range(0x150, 0x160)) | {0x191, ID_MASTER_SLAVE, ID_ENABLE}
-SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))  # 0x470 offset
-# Which frames make up each kind of feedback: a kind is as old as its oldest frame.
+ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260
+# Only a commander sends these: hearing one means a teach-input arm or another program.
+COMMAND_IDS = frozenset(range(0x150, 0x160)) | {0x191, 0x470, ID_ENABLE}
+SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))  # by 0x470
+# The frames of each kind of feedback: a kind is as old as its oldest frame.
 FEEDBACK_IDS = {"status": (ID_ARM_STATUS,), "ee_pose": ID_END_POSE_FB, "joints": ID_JOINTS_FB,
                 "drivers": ID_MOTOR_LOW_SPEED}
 
@@ -97,17 +81,13 @@ CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06  # 0x151 B0 
 MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02  # 0x151 B1 / 0x2A1 B2
 ARM_NORMAL, ARM_ESTOP = 0x00, 0x01  # 0x2A1 B1
 CTRL_MODE_NAMES = ("standby", "CAN command control", "teach", "Ethernet", "Wi-Fi", "remote",
-                   "linkage teach-input (master arm)", "offline trajectory")  # 0x2A1 B0
+                   "linkage teach-input (master arm)", "offline trajectory")
 ARM_STATUS_NAMES = ("normal", "emergency stop", "no IK solution", "singularity",
                     "target beyond limit", "joint communication error", "joint brake not released",
-                    "collision", "over-speed while drag-teaching", "joint status error",
-                    "other error", "teach recording", "teach executing", "teach paused",
-                    "main-board over-temperature", "brake-resistor over-temperature")  # 0x2A1 B1
-ENABLED_BIT = 1 << 6  # bit 6 of 0x2A8 B6 and of 0x261-0x266 B5: driver enabled
+                    "collision", "drag-teach over-speed", "joint status error", "other error")
+ENABLED_BIT = 1 << 6  # 0x2A8 B6 and 0x261-0x266 B5: driver enabled
 
-M_TO_WIRE = 1e6  # metres -> 0.001 mm (positions, gripper width)
-RAD_TO_WIRE = 180_000.0 / math.pi  # radians -> 0.001 degree
-NM_TO_WIRE = 1000.0  # N*m -> 0.001 N*m
+M_TO_WIRE, RAD_TO_WIRE, NM_TO_WIRE = 1e6, 180_000.0 / math.pi, 1000.0  # 0.001 mm, deg, N*m
 POSE_SCALES = (M_TO_WIRE,) * 3 + (RAD_TO_WIRE,) * 3  # x y z rx ry rz
 # Largest |wire value| accepted; the SDK drops feedback beyond these as "abnormal data".
 POSE_LIMITS = (1_000_000,) * 3 + (361_000,) * 3  # 1 m, 361 deg
@@ -115,9 +95,9 @@ WIRE_MAX_JOINT, WIRE_MAX_GRIPPER, WIRE_MAX_EFFORT = 360_000, 150_000, 5_000  # 1
 
 JOINT_LIMITS_RAD = ((-2.6179, 2.6179), (0.0, 3.14), (-2.967, 0.0),
                     (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6, SDK table
-GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's range is the same 0..0.07
+GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's range is the same
 TOOL_M = 0.145  # flange -> fingertip point along the flange z axis (the SDK demo's gripper)
-WRIST_TO_FLANGE_M = 0.091  # J5/J6 wrist centre -> flange (SDK DH d6): the point the keep-out limits
+WRIST_TO_FLANGE_M = 0.091  # J5/J6 wrist centre -> flange (SDK DH d6): what the keep-out limits
 HAND_TO_FLANGE = np.diag([1.0, -1.0, -1.0])  # Rx(pi): the sim's fingers point along -z, flange +z
 SIM_HOME_W = (0.0, -0.02, 0.12)  # m, world: where the simulator's demos start, the ready point
 SIM_BOX_B = (0.15, 0.55, -0.22, 0.22, 0.005, 0.30)  # the simulator's workspace, default base frame
@@ -142,8 +122,8 @@ class SafetyError(PiperError):
 # =================================================================================================
 class Frame(NamedTuple):
     """One classic CAN frame; str() gives cansend syntax: `cansend can0 151#0100320000000000`."""
-    can_id: int  # 11-bit identifier
-    data: bytes  # payload, 8 bytes for every PIPER frame
+    can_id: int
+    data: bytes
 
     def __str__(self) -> str:
         return f"{self.can_id:03X}#{bytes(self.data).hex().upper()}"
@@ -168,7 +148,8 @@ def _pair_frames(ids, values, scales, limits, names: str) -> list[Frame]:
 
 
 def encode_mode(move_mode: int, speed_pct: float) -> Frame:
-    """0x151: CAN command control in MOVE_P / MOVE_J / MOVE_L at speed_pct (0..100 %).
+    """0x151: CAN command control in MOVE_P / MOVE_J / MOVE_L at speed_pct (0..100 %); B3 0x00
+    position-velocity (0xAD would be MIT), B4 dwell 0, B5 installation 0 (as the SDK).
 
     >>> str(encode_mode(MOVE_P, 50))
     '151#0100320000000000'
@@ -176,33 +157,30 @@ def encode_mode(move_mode: int, speed_pct: float) -> Frame:
     if move_mode not in (MOVE_P, MOVE_J, MOVE_L):
         raise PiperError(f"move_mode {move_mode!r} is not MOVE_P (0), MOVE_J (1) or MOVE_L (2)")
     speed = to_wire(speed_pct, 1.0, 100, "speed_pct", low=0)
-    # B3 0x00 position-velocity (0xAD would be MIT), B4 dwell 0, B5 installation 0 (as the SDK).
     return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, 0, 0, 0, 0, 0]))
 
 
-def encode_end_pose(pose: Sequence[float], ids: Sequence[int] = ID_END_POSE) -> list[Frame]:
-    """0x152-0x154: flange target (x y z m, rx ry rz rad), acted on in MOVE P / MOVE L, always all
-    three in order; ids=ID_END_POSE_FB gives the feedback 0x2A2-0x2A4, which has the same layout."""
+def encode_end_pose(pose, ids=ID_END_POSE) -> list[Frame]:
+    """0x152-0x154: flange target (x y z m, rx ry rz rad) for MOVE P / L, all three, in order;
+    ids=ID_END_POSE_FB gives the feedback 0x2A2-0x2A4, which has the same layout."""
     return _pair_frames(ids, pose, POSE_SCALES, POSE_LIMITS, "x y z rx ry rz")
 
 
-def encode_joints(q: Sequence[float], ids: Sequence[int] = ID_JOINTS) -> list[Frame]:
-    """0x155-0x157: joint target J1..J6 (rad), acted on in MOVE J (ID_JOINTS_FB: 0x2A5-0x2A7)."""
+def encode_joints(q, ids=ID_JOINTS) -> list[Frame]:
+    """0x155-0x157: joint target J1..J6 (rad) for MOVE J (ID_JOINTS_FB: feedback 0x2A5-0x2A7)."""
     return _pair_frames(ids, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
 
 
-def encode_gripper(width_m: float, effort_nm: float, enable: bool = True,
-                   clear_error: bool = False) -> Frame:
-    """0x159: opening (m, 0 closed), effort limit (N*m, 0..5); B6 bit 0 enable, bit 1 clear error
-    (the SDK's English table says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
+def encode_gripper(width_m: float, effort_nm: float, enable=True, clear_error=False) -> Frame:
+    """0x159: opening (m, 0 closed), effort limit (N*m); B6 bit 0 enable, bit 1 clear error (the
+    SDK's English table says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
 
     >>> str(encode_gripper(0.050, 1.0))
     '159#0000C35003E80100'
     """
     width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m", low=0)
     effort = to_wire(effort_nm, NM_TO_WIRE, WIRE_MAX_EFFORT, "gripper effort_nm", low=0)
-    code = int(enable) | 2 * int(clear_error)
-    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, code, 0))
+    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, enable + 2 * clear_error, 0))
 
 
 def encode_enable(on: bool) -> Frame:
@@ -212,25 +190,28 @@ def encode_enable(on: bool) -> Frame:
 
 def encode_estop() -> Frame:
     """0x150 01, quick stop: the motors stop holding and the arm SINKS slowly under damping."""
-    return Frame(ID_MOTION_CTRL_1, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
+    return Frame(0x150, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
 
 
 def encode_reset() -> Frame:
     """0x150 02, the SDK's "resume": clears errors and removes motor power: THE ARM DROPS."""
-    return Frame(ID_MOTION_CTRL_1, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))
+    return Frame(0x150, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))
 
 
 def encode_master_slave(motion_output: bool = True) -> Frame:
     """0x470 FC (motion-output, normal) or FA (teach-input, ignores commands), no ID offsets."""
-    return Frame(ID_MASTER_SLAVE, bytes([0xFC if motion_output else 0xFA, 0, 0, 0, 0, 0, 0, 0]))
+    return Frame(0x470, bytes([0xFC if motion_output else 0xFA, 0, 0, 0, 0, 0, 0, 0]))
 
 
 # --- arm -> host: the feedback types, decode(), and the encoders the simulated arm answers with
+def _name(names, code: int) -> str:
+    return names[code] if code < len(names) else f"code 0x{code:02X}"
+
 
 class ArmStatus(NamedTuple):
     """0x2A1: what the arm controller is doing."""
-    ctrl_mode: int  # 0 standby, 1 CAN command control, ..., 6 linkage teach-input (CTRL_MODE_NAMES)
-    arm_status: int  # 0x00 normal, 0x01 e-stop, 0x07 collision, ... (ARM_STATUS_NAMES)
+    ctrl_mode: int  # CTRL_MODE_NAMES
+    arm_status: int  # ARM_STATUS_NAMES
     mode_feed: int  # move mode in force: 0 MOVE P, 1 MOVE J, 2 MOVE L, ...
     teach_status: int  # drag-teach state (0 off)
     motion_status: int  # 0 at target, 1 not yet at target
@@ -238,14 +219,15 @@ class ArmStatus(NamedTuple):
     err_code: int  # u16: bits 8-13 J1-J6 angle over limit, bits 0-5 J1-J6 communication error
 
     def describe(self) -> str:
-        names = [n[c] if c < len(n) else f"code 0x{c:02X}" for n, c in
-                 ((CTRL_MODE_NAMES, self.ctrl_mode), (ARM_STATUS_NAMES, self.arm_status))]
-        return (f"{names[0]}, {names[1]}, move mode {self.mode_feed}, "
-                f"{'moving' if self.motion_status else 'at target'}, error bits 0x{self.err_code:04X}")
+        mode = _name(CTRL_MODE_NAMES, self.ctrl_mode)
+        status = _name(ARM_STATUS_NAMES, self.arm_status)
+        moving = "moving" if self.motion_status else "at target"
+        return (f"{mode}, {status}, move mode {self.mode_feed}, {moving}, "
+                f"error bits 0x{self.err_code:04X}")
 
 
 class Part(NamedTuple):
-    """0x2A2-0x2A4 (kind "ee_pose", flange x y z m / rx ry rz rad) or 0x2A5-0x2A7 ("joints")."""
+    """0x2A2-0x2A4 (kind "ee_pose", flange m / rad) or 0x2A5-0x2A7 ("joints", rad): 2 of 6."""
     kind: str
     first: int  # index of values[0] in the six: 0, 2 or 4
     values: tuple[float, float]
@@ -279,9 +261,9 @@ def encode_gripper_feedback(width_m: float, effort_nm: float, status_bits: int) 
     return Frame(ID_GRIPPER_FB, struct.pack(">ihBx", width, effort, status_bits))
 
 
-def encode_motor_low_speed(motor: int, bus_voltage_v: float, driver_temp_c: float,
-                           motor_temp_c: float, status_bits: int, bus_current_a: float) -> Frame:
-    """0x260 + motor: volts u16 (0.1 V), driver i16 (C), motor i8 (C), status u8, current u16 (mA)."""
+def encode_motor_low_speed(motor, bus_voltage_v, driver_temp_c, motor_temp_c, status_bits,
+                           bus_current_a) -> Frame:
+    """0x260 + motor: volts u16 (0.1 V), temps i16 / i8 (C), status u8, current u16 (mA)."""
     return Frame(0x260 + motor, struct.pack(
         ">HhbBH", to_wire(bus_voltage_v, 10.0, 65535, "volts", 0),
         to_wire(driver_temp_c, 1.0, 32767, "driver temp"), to_wire(motor_temp_c, 1.0, 127, "temp"),
@@ -289,8 +271,8 @@ def encode_motor_low_speed(motor: int, bus_voltage_v: float, driver_temp_c: floa
 
 
 def decode(frame: Frame):
-    """A feedback frame -> ArmStatus / Part / GripperFeedback / MotorLowSpeed in SI units; None for
-    an ID not read here; PiperError for a short frame or one the SDK would drop as abnormal.
+    """A feedback frame -> ArmStatus / Part / GripperFeedback / MotorLowSpeed in SI units; None
+    for an ID not read here; PiperError for a short frame or one the SDK would drop as abnormal.
 
     >>> decode(Frame(0x2A5, bytes.fromhex("00002710ffffb1e0")))  # J1 = 10 deg, J2 = -20 deg
     Part(kind='joints', first=0, values=(0.17453292519943295, -0.3490658503988659))
@@ -310,7 +292,8 @@ def decode(frame: Frame):
         raw = struct.unpack(">ii", data)
         if any(abs(r) > lim for r, lim in zip(raw, limits)):
             raise PiperError(f"0x{cid:03X}: raw values {raw} are beyond the plausible {limits}")
-        return Part("ee_pose" if pose else "joints", first, (raw[0] / scales[0], raw[1] / scales[1]))
+        values = (raw[0] / scales[0], raw[1] / scales[1])
+        return Part("ee_pose" if pose else "joints", first, values)
     if cid == ID_GRIPPER_FB:
         width, effort, bits = struct.unpack(">ihBx", data)
         if width > WIRE_MAX_GRIPPER:  # the SDK filters only the top end; slightly negative is real
@@ -323,19 +306,9 @@ def decode(frame: Frame):
 # =================================================================================================
 # 3. Transports: SocketCAN, slcan serial, python-can (optional), in-memory
 # =================================================================================================
-# recv(timeout_s) -> (frame, arrival time in time.monotonic() seconds), or None when nothing came.
-# The arrival time comes from the kernel or the read, not from when the reader got round to it,
-# so a backlog behind a busy policy is never mistaken for fresh feedback.
-
-class Transport(Protocol):
-    name: str
-
-    def send(self, frame: Frame) -> None: ...
-
-    def recv(self, timeout_s: float) -> tuple[Frame, float] | None: ...
-
-    def close(self) -> None: ...
-
+# A transport has .name, send(frame), close() and recv(timeout_s) -> (frame, arrival time in
+# time.monotonic() s) or None. The arrival time comes from the kernel or the read, not from when
+# the reader got round to it, so a backlog behind a busy policy never passes for fresh feedback.
 
 def _wall_to_monotonic(t_wall: float) -> float:
     now_wall, now = time.time(), time.monotonic()
@@ -394,9 +367,8 @@ class SocketCANBus:
             self._sock.send(pack_socketcan(frame))
         except OSError as e:
             if e.errno == errno.ENOBUFS:  # the TX queue fills when no node acknowledges our frames
-                raise PiperError(f"{self.name}: transmit queue full, nobody acknowledges: check the "
-                                 "arm's power, CAN-H/CAN-L wiring and bitrate "
-                                 "(`ip -details -statistics link show`)") from e
+                raise PiperError(f"{self.name}: transmit queue full, nobody acknowledges: check "
+                                 "the arm's power, CAN-H/CAN-L wiring and bitrate") from e
             raise
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
@@ -417,9 +389,7 @@ class SocketCANBus:
 
 
 # --- slcan (a USB serial adapter speaking the Lawicel ASCII protocol, e.g. CANable), stdlib tty
-SLCAN_BITRATE_CODES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3",
-                       125_000: b"S4", 250_000: b"S5", 500_000: b"S6", 800_000: b"S7",
-                       1_000_000: b"S8"}
+SLCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 
 
 def format_slcan(frame: Frame) -> bytes:
@@ -458,16 +428,15 @@ class SlcanBus:
         import termios
         import tty
         self.name, self.bad_lines, self._buf, self._buf_t = f"slcan {port}", 0, b"", 0.0
-        if bitrate not in SLCAN_BITRATE_CODES:
-            raise PiperError(f"slcan has no code for {bitrate} bit/s; the PIPER needs {PIPER_BITRATE}")
+        if bitrate not in SLCAN_BITRATES:
+            raise PiperError(f"slcan has no code for {bitrate} bit/s; the PIPER uses 1000000")
         busy = (f"serial port {port} is busy: another program holds it (a running `piper.py run`, "
                 f"the piper_sdk, slcand, ModemManager); find it with `fuser -v {port}`")
         try:  # O_NONBLOCK so open() cannot hang on modem lines; blocking again below
             self._fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as e:
             raise PiperError(busy if e.errno == errno.EBUSY else f"no serial port {port} "
-                             f"({e.strerror}): check `ls /dev/ttyACM* /dev/ttyUSB*` and the dialout "
-                             "group") from e
+                             f"({e.strerror}): see `ls /dev/ttyACM* /dev/ttyUSB*`") from e
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as pyserial's exclusive=True
             tty.setraw(self._fd)
@@ -477,7 +446,8 @@ class SlcanBus:
                              f"{port} is not a serial port ({e})") from e
         os.set_blocking(self._fd, True)
         time.sleep(open_delay_s)  # as python-can: some adapters reset when the port opens
-        self._write(b"\r\r\rC\r" + SLCAN_BITRATE_CODES[bitrate] + b"\rO\r")  # flush, close, rate, open
+        code = b"S%d" % SLCAN_BITRATES.index(bitrate)
+        self._write(b"\r\r\rC\r" + code + b"\rO\r")  # flush, close, set the bitrate, open
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -547,8 +517,8 @@ class PythonCanBus:
 
 # --- In memory (tests, the simulated arm)
 class MemoryBus:
-    """An in-memory CAN bus: a frame one port sends reaches every other port (a sender does not
-    hear itself). `log` keeps the last frames as (monotonic time, sender name, frame)."""
+    """In-memory CAN: a frame one port sends reaches every other port (not itself); `log` keeps
+    the last frames as (monotonic time, sender name, frame)."""
 
     def __init__(self):
         self.ports, self.lock, self.log = [], threading.Lock(), deque(maxlen=20_000)
@@ -561,7 +531,7 @@ class MemoryBus:
 
 
 class MemoryPort:
-    """One node's connection to a MemoryBus (a Transport); an unread port drops frames past 10,000."""
+    """One node's connection to a MemoryBus; an unread port drops frames past 10,000."""
 
     def __init__(self, bus: MemoryBus, name: str):
         self.name, self.bus, self.queue = f"memory:{name}", bus, queue.Queue(maxsize=10_000)
@@ -589,16 +559,10 @@ class MemoryPort:
 # =================================================================================================
 # 4. Geometry: fingertip point, world frame <-> base frame
 # =================================================================================================
-# tip_b = Rz(yaw) @ tip_w + origin_b;  R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)  (the hand's fingers
-# point along its -z, the flange's tool axis is +z). Top view, defaults (yaw 90 deg, origin 0.35 m):
-#
-#                                  +x_w = +y_b
-#                                      ^
-#   [third camera] ---- +y_w ----->    o world origin -------- 0.35 m -------- (PIPER base, z up)
-#   at y_w = -0.2 m, 0.5 m up      table centre, z_w = 0        +x_b points back at the camera
-#
-# The fingertip point is the flange + tool_m along the flange z axis, as the simulator's ee_pose is
-# the point between the fingertips; every box, speed and lead limit here is about that point.
+# tip_b = Rz(yaw) @ tip_w + origin_b;  R_flange_b = Rz(yaw) @ R(rpy_w) @ Rx(pi)  (the hand's
+# fingers point along its -z, the flange's tool axis is +z); README "Measuring the world-to-base
+# transform" draws the defaults. The fingertip point is the flange + tool_m along the flange z, as
+# the simulator's ee_pose is the point between the fingertips; every limit here is about it.
 
 def wrap_angle(a):
     """Angle(s) in rad -> [-pi, pi)."""
@@ -654,8 +618,7 @@ def wrist_radius(tip_pose_b, tool_m: float) -> float:
 
 
 # =================================================================================================
-# 5. A simulated PIPER: follows commanded flange poses, with lag, and tells the truth a real arm
-#    would where the guards need it (no kinematics)
+# 5. A simulated PIPER, no kinematics: the truths a real arm would tell where the guards need them
 # =================================================================================================
 SIM_JOINTS = (0.0, 1.2, -1.0, 0.0, 0.6, 0.0)  # rad, J2..J6 as reported (J1 follows the wrist)
 
@@ -691,9 +654,9 @@ class SimPiper:
         self._thread.join(timeout=2.0)
         self.port.close()
 
-    def _j1(self) -> float:
+    def _j1(self) -> float:  # the wrist's azimuth: flips by pi when it crosses the base axis
         wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
-        return math.atan2(wrist[1], wrist[0])  # flips by pi when the wrist crosses the base axis
+        return math.atan2(wrist[1], wrist[0])
 
     def _loop(self) -> None:
         tick, last = 0, time.monotonic()
@@ -715,7 +678,7 @@ class SimPiper:
             self.enable_at = time.monotonic() + self.enable_delay_s
         elif cid == ID_MODE and d[0] == CTRL_CAN and self.enabled and not self.ignore_mode:
             self.ctrl_mode, self.move_mode = CTRL_CAN, d[1]
-        elif cid == ID_MOTION_CTRL_1 and d[0] == 0x01:
+        elif cid == 0x150 and d[0] == 0x01:
             self.arm_status, self.target = ARM_ESTOP, None
         elif cid in ID_END_POSE:  # a target counts once all three frames arrived, 0x154 last
             self._parts[cid] = struct.unpack(">ii", d)
@@ -747,7 +710,8 @@ class SimPiper:
                   and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4)
         status = ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)
         frames = [encode_arm_status(status), *encode_end_pose(self.pose, ID_END_POSE_FB),
-                  *encode_joints(self.q, ID_JOINTS_FB), encode_gripper_feedback(self.gripper_m, 0, 0)]
+                  *encode_joints(self.q, ID_JOINTS_FB),
+                  encode_gripper_feedback(self.gripper_m, 0, 0)]
         bits = ENABLED_BIT if self.enabled else 0
         return frames + [encode_motor_low_speed(m, 24.0, 30.0, 28.0, bits, 0.0)
                          for m in range(1, 7) if drivers]
@@ -765,14 +729,15 @@ class SafetyLimits:
     keepout_m: float = 0.12  # the wrist centre stays this far from the base z axis (IK flips J1), m
     max_lead_m: float = 0.03  # a target at most this far from the measured fingertip, m
     max_lead_rad: float = 0.2  # and each angle at most this far from the measured one, rad
-    joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this between frames
+    joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this at once
     gripper_effort_nm: float = 1.0  # effort limit (0..5 N*m) sent with each gripper command
     feedback_timeout_s: float = 0.25  # feedback older than this is stale (as the SDK's ~0.25 s)
     policy_timeout_s: float = 1.0  # once moving, no new command for this long: the watchdog holds
 
     def __post_init__(self):
-        self.box_min_m, self.box_max_m = tuple(map(float, self.box_min_m)), tuple(map(float, self.box_max_m))
-        if len(self.box_min_m) != 3 or any(lo >= hi for lo, hi in zip(self.box_min_m, self.box_max_m)):
+        self.box_min_m = tuple(map(float, self.box_min_m))
+        self.box_max_m = tuple(map(float, self.box_max_m))
+        if len(self.box_min_m) != 3 or any(a >= b for a, b in zip(self.box_min_m, self.box_max_m)):
             raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max "
                              f"{self.box_max_m}")
         for name in ("max_lead_m", "max_lead_rad", "joint_jump_rad", "feedback_timeout_s",
@@ -807,7 +772,7 @@ def limit_target(target, measured, previous, limits: SafetyLimits) -> tuple[np.n
                      or np.abs(wrap_angle(p[3:] - m[3:])).max() > limits.max_lead_rad + 1e-9):
         raise SafetyError(f"the target puts the wrist within the {limits.keepout_m} m keep-out "
                           "around the base axis, where the arm's IK flips J1")
-    return p.copy(), notes + [f"wrist inside the {limits.keepout_m} m keep-out, previous target kept"]
+    return p.copy(), notes + [f"wrist inside the {limits.keepout_m} m keep-out, previous kept"]
 
 
 @dataclass
@@ -857,14 +822,13 @@ class PiperArm:
 
     def __init__(self, transport: Transport, limits: SafetyLimits | None = None,
                  dry_run: bool = False, echo=print):
-        self.transport, self.limits, self.dry_run, self._echo = transport, limits, dry_run, echo
+        self.transport, self.dry_run, self._echo = transport, dry_run, echo
         self.limits = limits or SafetyLimits()
         self.clipped, self.last_clip = 0, ""  # how many commands a limit changed, and why the last
         self.hold_reason: str | None = None  # set once the arm holds; moves are refused from then
         self._state, self._state_lock = PiperState(), threading.Lock()
         self._send_lock = threading.RLock()  # one frame group at a time (main thread vs watchdog)
-        self._speed_pct, self._target, self._armed = 0, None, False  # armed: the watchdog watches
-        self._last_command_t = -math.inf
+        self._speed_pct, self._target, self._last_command_t = 0, None, -math.inf
         self._stop, self._threads = threading.Event(), []
 
     def state(self) -> PiperState:
@@ -963,14 +927,14 @@ class PiperArm:
                 raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old): check the "
                                   "cable and the arm")
         if st.joint_jump:
-            raise SafetyError(st.joint_jump + " between frames (the IK flipped near the base axis?)")
+            raise SafetyError(st.joint_jump + " (the IK flipped near the base axis?)")
         for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
             if not lo - 0.02 <= q <= hi + 0.02:  # 0.02 rad of noise: J2 and J3 rest at their limit
                 raise SafetyError(f"J{j + 1} reads {math.degrees(q):.1f} deg, beyond its limit "
                                   f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
-            raise SafetyError(f"the arm is under {s.describe().split(',')[0]} control and ignores "
-                              "CAN commands; a teach-input arm needs `cansend can0 "
+            raise SafetyError(f"the arm is under {_name(CTRL_MODE_NAMES, s.ctrl_mode)} control, "
+                              "deaf to CAN; a teach-input arm needs `cansend can0 "
                               "470#FC00000000000000`")
         if now - st.arrived.get("foreign", -math.inf) < FOREIGN_COMMAND_WINDOW_S:
             raise SafetyError("another node sends motion commands on this bus (a teach-input arm "
@@ -978,13 +942,14 @@ class PiperArm:
         if s.arm_status != ARM_NORMAL or s.err_code & 0x3F:
             raise SafetyError(f"the arm reports {s.describe()}; after a quick stop only a reset "
                               "(0x150 02: THE ARM DROPS, support it) or a power cycle clears it")
-        if not self.dry_run and (ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not st.drivers_enabled()):
+        drivers_off = ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not st.drivers_enabled()
+        if drivers_off and not self.dry_run:
             raise SafetyError("the drivers are not all reported enabled: enable() first")
         return st
 
     def enable(self, timeout_s: float = 5.0) -> None:
         """0x471 07 02 every 10 ms (as the SDK's EnablePiper) until all six drivers report enabled
-        in frames that arrived after we started. The gripper is left alone: it may hold an object."""
+        in frames newer than the first (ages < 0). The gripper is left alone: it may hold one."""
         t0 = time.monotonic()
         while True:
             self._send_group([encode_enable(True)])
@@ -1006,13 +971,13 @@ class PiperArm:
             self._send_group([frame])
             time.sleep(0.05)
             st = self.state()
-            confirmed = st.ages(t0)["status"] < 0 and st.status[0::2][:2] == (CTRL_CAN, MOVE_P)
-            if self.dry_run or confirmed:
+            mode = st.status and (st.status.ctrl_mode, st.status.mode_feed)
+            if self.dry_run or (st.ages(t0)["status"] < 0 and mode == (CTRL_CAN, MOVE_P)):
                 break
             if time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the arm did not confirm CAN control in MOVE P within {timeout_s} "
-                                 f"s (it reports {st.status.describe()}): check the teach pendant "
-                                 "and `python piper.py status`")
+                raise PiperError(f"the arm did not confirm CAN control in MOVE P within "
+                                 f"{timeout_s} s (it reports {st.status.describe()}): check the "
+                                 "teach pendant and `python piper.py status`")
         self._speed_pct = frame.data[2]
 
     def move_to_pose(self, pose, gripper_m: float | None = None,
@@ -1037,7 +1002,7 @@ class PiperArm:
             try:
                 self._send_group(frames)
             finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know of it
-                self._last_command_t, self._armed, self._target = time.monotonic(), True, target
+                self._last_command_t, self._target = time.monotonic(), target
         return target
 
     def _hold(self, reason: str, send_target: bool = True) -> None:
@@ -1046,12 +1011,12 @@ class PiperArm:
         with self._send_lock:
             if self.hold_reason:
                 return
-            self.hold_reason, self._armed = reason, False
+            self.hold_reason = reason
             log.warning("piper: holding: %s", reason)
             st = self.state()
             ages = st.ages(time.monotonic())
             fresh = max(ages["status"], ages["ee_pose"]) <= self.limits.feedback_timeout_s
-            if send_target and fresh and self._target is not None and st.status.arm_status == 0:
+            if send_target and fresh and self._target is not None and not st.status.arm_status:
                 try:
                     self._send_group([encode_mode(MOVE_P, self._speed_pct),
                                       *encode_end_pose(st.ee_pose)])
@@ -1063,7 +1028,7 @@ class PiperArm:
             try:
                 st, now = self.state(), time.monotonic()
                 stale = max(v for k, v in st.ages(now).items() if k != "drivers")
-                if not self._armed or self.hold_reason:
+                if self._target is None or self.hold_reason:  # not moving yet, or holding
                     continue
                 if stale > self.limits.feedback_timeout_s:
                     self._hold(f"watchdog: feedback stale for {stale:.2f} s", send_target=False)
@@ -1088,13 +1053,13 @@ class PiperArm:
 
 
 def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
-    """The decoded feedback as `python piper.py status` prints it (poses in mm and deg)."""
-    def pose(p):
-        return f"x y z {np.round(p[:3] * 1e3, 1).tolist()} mm, rx ry rz " \
-               f"{np.round(np.degrees(p[3:]), 2).tolist()} deg"
+    """The decoded feedback, as `python piper.py status` prints it (mm and deg)."""
+    mm_deg = np.r_[1e3, 1e3, 1e3, np.degrees([1, 1, 1])]
+    tip = flange_to_tip(st.ee_pose, tool_m)
     return "\n".join([f"arm:     {st.status.describe()}",
                       f"joints:  {np.round(np.degrees(st.joints), 2).tolist()} deg",
-                      f"flange:  {pose(st.ee_pose)}", f"tip:     {pose(flange_to_tip(st.ee_pose, tool_m))}",
+                      f"flange:  x y z rx ry rz {np.round(st.ee_pose * mm_deg, 1).tolist()}",
+                      f"tip:     x y z rx ry rz {np.round(tip * mm_deg, 1).tolist()}",
                       f"gripper: {st.gripper}", *(f"driver:  {m}" for m in st.drivers),
                       f"frames:  {dict(st.counts)}"])
 
@@ -1127,7 +1092,8 @@ class OpenCVCamera:
         self._cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
         self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
         self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
-        if not self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1) or self._cap.get(cv2.CAP_PROP_BUFFERSIZE) != 1:
+        self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        if self._cap.get(cv2.CAP_PROP_BUFFERSIZE) != 1:
             log.warning("piper: camera %s keeps its own frame queue (lag up to ~100 ms)", source)
         ok, bgr = self._cap.read()
         if not ok or bgr is None:  # /dev/video1, /dev/video3 ... are often metadata nodes
@@ -1160,7 +1126,7 @@ def square_resize(image: np.ndarray, size: int) -> np.ndarray:
 
 
 def load_policy(ckpt: str, device: str = "cpu"):
-    """acvla.load_policy(ckpt, device) -> .image_size, .control_hz, .act(obs, instruction) -> (7,)."""
+    """acvla.load_policy(ckpt, device): .image_size, .control_hz, .act(obs, instruction) -> (7,)."""
     if ckpt == "demo":
         return DemoPolicy()
     try:
@@ -1174,7 +1140,7 @@ def load_policy(ckpt: str, device: str = "cpu"):
 
 
 class DemoPolicy:
-    """--ckpt demo: a 1 cm circle in the table plane, 40 steps a turn, open then closed each half."""
+    """--ckpt demo: a 1 cm circle in the table plane, 40 steps a turn, open, then closed."""
     image_size, control_hz = 64, 20
 
     def __init__(self):
@@ -1199,8 +1165,10 @@ def step_target(target, action, rate_hz: float, max_speed_m_s: float, max_rot_sp
         raise SafetyError(f"the policy returned {a.tolist()}, not 7 finite numbers")
     cap = max_speed_m_s / rate_hz
     d = a[:3] * min(1.0, cap / max(float(np.linalg.norm(a[:3])), 1e-12))
-    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz) * free_rotation
-    return np.r_[target[:3] + d, wrap_angle(target[3:] + rot)], (0.0 if a[6] > 0 else GRIPPER_OPEN_M)
+    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz)
+    rot = rot if free_rotation else np.zeros(3)
+    width = 0.0 if a[6] > 0 else GRIPPER_OPEN_M
+    return np.r_[target[:3] + d, wrap_angle(target[3:] + rot)], width
 
 
 @dataclass
@@ -1217,7 +1185,8 @@ class RunConfig:
 
 
 def ready_pose_b(cfg: RunConfig) -> np.ndarray:
-    return world_to_base([*cfg.ready_w, 0.0, 0.0, 0.0], cfg.world_yaw_rad, np.asarray(cfg.world_origin_m))
+    origin = np.asarray(cfg.world_origin_m)
+    return world_to_base([*cfg.ready_w, 0.0, 0.0, 0.0], cfg.world_yaw_rad, origin)
 
 
 def at_pose(arm: PiperArm, pose_b, tol_m: float = 0.005, tol_rad: float = 0.05) -> bool:
@@ -1233,8 +1202,8 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
     would leave the path to the arm's planner, unchecked against the box and the keep-out."""
     goal = ready_pose_b(cfg)
     if limit_target(goal, goal, None, arm.limits)[1]:  # (the keep-out raises)
-        raise PiperError(f"the ready fingertip {np.round(goal[:3], 3).tolist()} m (base) is outside "
-                         "the box")
+        raise PiperError(f"the ready fingertip {np.round(goal[:3], 3).tolist()} m (base) is "
+                         "outside the box")
     arm.enable()
     arm.enter_can_control(cfg.speed_pct)
     target, deadline = arm.tip(), time.monotonic() + timeout_s
@@ -1245,8 +1214,8 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
         if np.abs(delta).max() < 1e-9 and (arm.dry_run or there):
             break
         if time.monotonic() > deadline:
-            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s (fingertip "
-                             f"at {np.round(arm.tip()[:3], 3).tolist()} m)")
+            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s "
+                             f"(fingertip at {np.round(arm.tip()[:3], 3).tolist()} m)")
         rot_speed = speed_m_s / max(arm.limits.tool_m, 0.05)
         target = step_target(target, [*delta, 0.0], 20.0, speed_m_s, rot_speed, True)[0]
         arm.move_to_pose(target, period_s=0.05)  # 20 Hz; once there, it feeds the watchdog
@@ -1312,7 +1281,7 @@ def open_bus(args) -> tuple[Transport, SimPiper | None]:
 
 
 def limits_and_config(args) -> tuple[SafetyLimits, RunConfig | None]:
-    """Flags -> validated limits and run config; a real move needs an explicit box above the table."""
+    """Flags -> validated limits and run config; a real move needs a box above the table."""
     if args.command == "status":
         return SafetyLimits(tool_m=args.tool_m), None
     if not (args.sim or args.dry_run or args.workspace):
@@ -1324,7 +1293,8 @@ def limits_and_config(args) -> tuple[SafetyLimits, RunConfig | None]:
                          f"{args.table_z} m")
     limits = SafetyLimits(box[0::2], box[1::2], tool_m=args.tool_m, keepout_m=args.keepout_m,
                           joint_jump_rad=math.radians(args.joint_jump_deg),
-                          policy_timeout_s=args.policy_timeout, gripper_effort_nm=args.gripper_effort)
+                          policy_timeout_s=args.policy_timeout,
+                          gripper_effort_nm=args.gripper_effort)
     cfg = RunConfig(math.radians(args.world_yaw_deg), (*args.world_xy, args.table_z),
                     tuple(args.ready), speed_pct=args.speed)
     return limits, cfg
@@ -1354,7 +1324,7 @@ def _with_arm(args, body) -> int:
 def cmd_status(args) -> int:
     def body(arm, cfg):
         deadline = time.monotonic() + DRIVER_INFO_TIMEOUT_S  # the slow driver frames may lag
-        while arm.state().ages(time.monotonic())["drivers"] == math.inf and time.monotonic() < deadline:
+        while None in arm.state().drivers and time.monotonic() < deadline:
             time.sleep(0.01)
         print(f"PIPER on {arm.transport.name}\n{format_state(arm.state(), args.tool_m)}")
     return _with_arm(args, body)
@@ -1392,10 +1362,10 @@ def cmd_run(args) -> int:
     def body(arm, cfg):
         cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed = rate, args.max_speed, args.max_rot_speed
         cfg.free_rotation = args.free_rotation
-        print(f"PIPER on {arm.transport.name}{' (dry run: frames are printed, not sent)' * args.dry_run};"
-              f" {rate:g} Hz, tip <= {args.max_speed} m/s, box {arm.limits.box_min_m}.."
-              f"{arm.limits.box_max_m} m.\nStop: Ctrl-C here or `kill -INT {os.getpid()}` (holds); "
-              "`piper.py estop` on SocketCAN (the arm sinks).")
+        dry = " (dry run: frames are printed, not sent)" if args.dry_run else ""
+        print(f"PIPER on {arm.transport.name}{dry}; {rate:g} Hz, tip <= {args.max_speed} m/s, "
+              f"box {arm.limits.box_min_m}..{arm.limits.box_max_m} m.\nStop: Ctrl-C here or "
+              f"`kill -INT {os.getpid()}` (holds); `piper.py estop` on SocketCAN (the arm sinks).")
         steps = run_policy(arm, policy, args.instruction, cams[0], cams[1], cfg,
                            max_steps=args.steps or None)
         print(f"done after {steps} steps; the arm holds its pose, motors on.")
@@ -1413,9 +1383,9 @@ def cmd_estop(args) -> int:
     transport, sim = open_bus(args)
     try:
         transport.send(encode_estop())
-        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly (damped, "
-              "not holding): support it. Only a reset (0x150 02, the arm drops) or a power cycle "
-              "clears it.")
+        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly "
+              "(damped, not holding): support it. Only a reset (0x150 02, the arm drops) or a "
+              "power cycle clears it.")
     finally:
         transport.close()
         if sim:
@@ -1428,13 +1398,13 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="Try --sim first; add --dry-run on the real arm first.")
     sub = parser.add_subparsers(dest="command", required=True)
     F = float
-    common = [("--slcan-delay", F, 2.0, "s to wait after opening an slcan port (adapters that reset "
-                                        "on open: 2; a CANable: 0)"),
+    common = [("--slcan-delay", F, 2.0, "s to wait after opening an slcan port (2: adapters that "
+                                        "reset on open; a CANable: 0)"),
               ("--timeout", F, 2.0, "s to wait for feedback"),
               ("--tool-m", F, TOOL_M, "flange -> fingertip point along the flange z axis, m")]
-    arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the box "
-                                 "may not reach below it; the world frame's z = 0"),
-           ("--world-yaw-deg", F, 90.0, "rotation about z from the sim's world frame to the base, deg"),
+    arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the "
+                                 "box may not reach below it; the world frame's z = 0"),
+           ("--world-yaw-deg", F, 90.0, "rotation about z from the world frame to the base, deg"),
            ("--keepout-m", F, 0.12, "keep the wrist centre this far from the base axis, m"),
            ("--joint-jump-deg", F, 17.0, "hold when a joint's feedback jumps more than this, deg"),
            ("--speed", F, 30.0, "PIPER speed percent in MOVE P, 0..100"),
@@ -1447,8 +1417,8 @@ def build_parser() -> argparse.ArgumentParser:
            ("--steps", int, 0, "stop after this many steps (0: until Ctrl-C)"),
            ("--max-speed", F, 0.15, "fingertip speed cap, m/s, at any --rate"),
            ("--max-rot-speed", F, 0.5, "rotation speed cap with --free-rotation, rad/s"),
-           ("--third-cam", str, None, "third-person camera: index or device path (real run: needed)"),
-           ("--wrist-cam", str, None, "wrist camera: index or device path (real run: needed)"),
+           ("--third-cam", str, None, "third-person camera: index or path (needed on the arm)"),
+           ("--wrist-cam", str, None, "wrist camera: index or path (needed on the arm)"),
            ("--cam-width", int, 640, "camera frame width, pixels"),
            ("--cam-height", int, 480, "camera frame height, pixels"),
            ("--cam-format", str, "MJPG", "camera FOURCC, e.g. MJPG or YUYV")]
@@ -1473,7 +1443,7 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         p.add_argument("--workspace", type=F, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX",
                                                                  "ZMIN", "ZMAX"),
-                       help=f"fingertip box, base frame, m; required on a real arm (else {SIM_BOX_B})")
+                       help=f"fingertip box, base frame, m; needed on the arm (else {SIM_BOX_B})")
         p.add_argument("--world-xy", type=F, nargs=2, default=(0.35, 0.0), metavar=("X", "Y"),
                        help="the world origin (the simulator's table centre) in the base frame, m")
         p.add_argument("--ready", type=F, nargs=3, default=SIM_HOME_W, metavar=("X", "Y", "Z"),
@@ -1483,7 +1453,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--ckpt", required=True,
                            help="checkpoint for acvla.load_policy, or 'demo' (a 1 cm circle)")
             p.add_argument("--free-rotation", action="store_true",
-                           help="apply the policy's rotations (default: keep the ready orientation)")
+                           help="apply the policy's rotations (default: keep the ready one)")
     return parser
 
 
