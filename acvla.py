@@ -1789,7 +1789,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     set_seed(cfg.seed)
     model = VLAPolicy(pcfg).to(device)
     ema = [p.detach().clone() for p in model.parameters()] if cfg.ema else None
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = list(model.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     # -- resume: weights, optimiser, EMA and step; the batches and noise follow from the step --
     start = 0
     if resume and ckpt_path.exists():
@@ -1853,12 +1854,11 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
             loss = net(batch, noise)                                       # eq. 3
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True)
             opt.step()
             if ema is not None:
-                with torch.no_grad():                 # ema <- ema + (1 - decay) * (p - ema)
-                    for e, p in zip(ema, model.parameters()):
-                        e.lerp_(p, 1 - cfg.ema)
+                with torch.no_grad():
+                    update_ema(ema, params, cfg.ema)
             losses.append(loss.item())
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.steps:

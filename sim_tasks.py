@@ -30,7 +30,9 @@ import argparse
 import json
 import math
 import os
+import queue
 import sys
+import threading
 import time
 import zipfile
 import zlib
@@ -815,33 +817,78 @@ class BatchPolicy(Protocol):
         """Will the next act_batch look at this episode's images? (False: not rendered)"""
 
 
+class EnvPool:
+    """n TaskEnvs of one task, each living in a thread of its own (an OpenGL context belongs to
+    the thread that made it), so that they step in parallel: MuJoCo's physics and rendering
+    release the GIL (2 envs: 1.75x the steps/s of one, here). Results are the same as stepping
+    them one by one: each env is deterministic and alone in its thread."""
+
+    def __init__(self, task_id: str, n: int, image_size: int):
+        self.inboxes = [queue.Queue() for _ in range(n)]
+        self.outboxes = [queue.Queue() for _ in range(n)]
+        self.threads = [threading.Thread(target=self._serve, daemon=True,
+                                         args=(task_id, image_size, inbox, outbox))
+                        for inbox, outbox in zip(self.inboxes, self.outboxes)]
+        for t in self.threads:
+            t.start()
+        self.run([lambda env: env] * n)                  # wait until every env is built
+
+    @staticmethod
+    def _serve(task_id, image_size, inbox, outbox):
+        env = TaskEnv(task_id, image_size)
+        while (job := inbox.get()) is not None:
+            try:
+                outbox.put((job(env), None))
+            except Exception as e:                   # raised again in the caller's thread
+                outbox.put((None, e))
+        env.close()
+
+    def run(self, jobs: list, rows: list[int] | None = None) -> list:
+        """jobs[k](env of rows[k]) for every k, in parallel -> their results in order."""
+        rows = list(range(len(jobs))) if rows is None else rows
+        for job, r in zip(jobs, rows):
+            self.inboxes[r].put(job)
+        results = [self.outboxes[r].get() for r in rows]
+        for _, error in results:
+            if error is not None:
+                raise error
+        return [value for value, _ in results]
+
+    def close(self) -> None:
+        for inbox in self.inboxes:
+            inbox.put(None)
+        for t in self.threads:
+            t.join()
+
+
 def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,
             place_instruction: str | None = None, swap_after: int = 10) -> list[tuple[str, int]]:
     """One episode per seed -> TaskEnv.outcome() of each. `parallel` episodes are stepped in
-    lockstep, so the policy runs batched. With place_instruction, an episode is told it instead
-    of the task's instruction once its fingers have been closed for swap_after steps."""
-    envs = [TaskEnv(task_id, policy.image_size) for _ in range(min(parallel, len(seeds)))]
-    results = []
-    for g in range(0, len(seeds), len(envs)):
-        group = list(zip(envs, seeds[g:g + len(envs)]))
-        obs = [env.reset(s) for env, s in group]
-        policy.reset([s for _, s in group])
+    lockstep, so the policy runs batched, and their envs step in parallel threads (EnvPool).
+    With place_instruction, an episode is told it instead of the task's instruction once its
+    fingers have been closed for swap_after steps."""
+    pool = EnvPool(task_id, min(parallel, len(seeds)), policy.image_size)
+    instruction, results = get_task(task_id).instruction, []
+    for g in range(0, len(seeds), parallel):
+        group = seeds[g:g + parallel]
+        obs = pool.run([lambda env, s=s: env.reset(s) for s in group])
+        policy.reset(group)
         live = list(range(len(group)))
-        instruction = group[0][0].task.instruction
         closed_for = [0] * len(group)           # steps with closed fingers; latched once swapped
         while live:
             told = [place_instruction if place_instruction and closed_for[i] >= swap_after
                     else instruction for i in live]
             actions = policy.act_batch([obs[i] for i in live], told, live)
-            for i, a in zip(list(live), actions):
-                obs[i], _, done = group[i][0].step(a, render=policy.needs_images(i))
-                held = closed_for[i] >= swap_after or obs[i]["gripper"] < HELD_BELOW
+            steps = pool.run([lambda env, a=a, r=policy.needs_images(i): env.step(a, render=r)
+                              for i, a in zip(live, actions)], live)
+            for i, (o, _, done) in zip(list(live), steps):
+                obs[i] = o
+                held = closed_for[i] >= swap_after or o["gripper"] < HELD_BELOW
                 closed_for[i] = closed_for[i] + 1 if held else 0
                 if done:
                     live.remove(i)
-        results += [env.outcome() for env, _ in group]
-    for env in envs:
-        env.close()
+        results += pool.run([lambda env: env.outcome()] * len(group))
+    pool.close()
     return results
 
 
