@@ -31,6 +31,7 @@ import json
 import math
 import os
 import queue
+import subprocess
 import sys
 import threading
 import time
@@ -45,7 +46,8 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platf
     os.environ["MUJOCO_GL"] = "egl"  # headless default; set MUJOCO_GL yourself to override
 # Mesa's software rasteriser renders a 64 px image faster in the calling thread than with worker
 # threads (1.3x per env step here), and pixel for pixel the same
-os.environ.setdefault("LP_NUM_THREADS", "0")
+if not os.environ.get("LP_NUM_THREADS_UNSET"):                # bench --compare's reference
+    os.environ.setdefault("LP_NUM_THREADS", "0")
 import mujoco  # noqa: E402  (after MUJOCO_GL is chosen)
 import numpy as np  # noqa: E402
 
@@ -1023,21 +1025,51 @@ def render_task(task_id: str, out: str | Path, image_size: int = 128, seed: int 
     env.close()
 
 
-def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITES, log=print) -> dict:
-    """Env steps/s with both cameras (random actions), and expert success / time per episode."""
-    env = TaskEnv(all_tasks(suites)[0], image_size)
-    env.reset(0)
+def env_steps_per_s(task_id: str, image_size: int, n: int = 1000, envs: int = 1) -> float:
+    """Steps/s of random actions with both cameras rendered every step; envs > 1 steps that
+    many envs in lockstep through an EnvPool, as the evaluation harness does."""
     rng = np.random.default_rng(0)
-    n = 1000
+    actions = [np.r_[rng.uniform(-MAX_DPOS, MAX_DPOS, 3), np.zeros(3), rng.choice([-1, 1])]
+               for _ in range(n // envs)]
+    pool = EnvPool(task_id, envs, image_size)
+
+    def advance(env, a):
+        return env.step(a) if env.steps < env.max_steps else env.reset(0)
+
+    def all_steps(env):                      # one env: the whole loop in its own thread
+        for a in actions:
+            advance(env, a)
+
+    pool.run([lambda env: env.reset(0)] * envs)
     t0 = time.perf_counter()
-    for i in range(n):
-        a = np.concatenate([rng.uniform(-MAX_DPOS, MAX_DPOS, 3), np.zeros(3), [rng.choice([-1, 1])]])
-        env.step(a)
-        if env.steps >= env.max_steps:
-            env.reset(i)
-    steps_per_s = n / (time.perf_counter() - t0)
-    log(f"env: {steps_per_s:.0f} steps/s")
-    result = {"env_steps_per_s": steps_per_s, "image_size": image_size, "tasks": {}}
+    if envs == 1:
+        pool.run([all_steps])
+    else:
+        for a in actions:
+            pool.run([lambda env: advance(env, a)] * envs)
+    rate = len(actions) * envs / (time.perf_counter() - t0)
+    pool.close()
+    return rate
+
+
+def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITES, compare=False,
+          log=print) -> dict:
+    """Env steps/s with both cameras (one env, and 10 in an EnvPool), and expert success / time
+    per episode. compare: first the one-env figure with Mesa's worker threads (the renderer's
+    default), in a subprocess, alternated with this process's."""
+    task = all_tasks(suites)[0].id
+    result = {"image_size": image_size, "tasks": {}}
+    for rep in range(3 if compare else 1):
+        if compare:
+            env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+            code = f"import sim_tasks; print(sim_tasks.env_steps_per_s('{task}', {image_size}))"
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                 env={**env, "LP_NUM_THREADS_UNSET": "1"}, cwd=Path(__file__).parent)
+            log(f"env, Mesa worker threads (reference): {float(out.stdout.split()[-1]):.0f} steps/s")
+        result["env_steps_per_s"] = env_steps_per_s(task, image_size)
+        log(f"env, one: {result['env_steps_per_s']:.0f} steps/s")
+    result["pool_steps_per_s"] = env_steps_per_s(task, image_size, envs=10)
+    log(f"env, 10 in an EnvPool: {result['pool_steps_per_s']:.0f} steps/s")
     for task in all_tasks(suites):
         env = TaskEnv(task, image_size)
         t0, ok, steps = time.perf_counter(), 0, 0
@@ -1046,8 +1078,10 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
             ok += ep["meta"]["success"]
             steps += len(ep["actions"])
         dt = (time.perf_counter() - t0) / episodes
-        result["tasks"][task.id] = {"success": ok / episodes, "mean_steps": steps / episodes, "s_per_episode": dt}
-        log(f"{task.id:14s} expert success {ok}/{episodes}  {steps / episodes:5.1f} steps  {dt * 1000:.0f} ms/episode")
+        result["tasks"][task.id] = {"success": ok / episodes, "mean_steps": steps / episodes,
+                                    "s_per_episode": dt}
+        log(f"{task.id:14s} expert success {ok}/{episodes}  {steps / episodes:5.1f} steps  "
+            f"{dt * 1000:.0f} ms/episode")
         env.close()
     return result
 
@@ -1078,6 +1112,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
     s.add_argument("--suites", default="all", help="comma list, or all / train / ood")
     s.add_argument("--json", help="also write the figures to this JSON file")
+    s.add_argument("--compare", action="store_true",
+                   help="alternate with a reference run that renders with Mesa's worker threads")
     return p
 
 
@@ -1103,7 +1139,7 @@ def main(argv=None) -> int:
             render_task(args.task, args.out, args.size, args.seed)
             print(f"wrote {args.out}")
         elif args.cmd == "bench":
-            res = bench(args.episodes, args.size, parse_suites(args.suites))
+            res = bench(args.episodes, args.size, parse_suites(args.suites), args.compare)
             if args.json:
                 Path(args.json).write_text(json.dumps(res, indent=1))
     except (ValueError, DemoFileError) as e:
