@@ -2603,28 +2603,34 @@ def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> d
     return {k: 1e3 * float(np.median(v[3:])) for k, v in times.items()}
 
 
+class TimedPolicy:
+    """A BatchPolicy that passes every call on and adds up the seconds spent in act_batch."""
+
+    def __init__(self, policy: Policy):
+        self.policy, self.image_size, self.seconds = policy, policy.image_size, 0.0
+
+    def reset(self, episode_seeds) -> None:
+        self.policy.reset(episode_seeds)
+
+    def needs_images(self, episode: int) -> bool:
+        return self.policy.needs_images(episode)
+
+    def act_batch(self, obs, instructions, episodes) -> np.ndarray:
+        t0 = time.perf_counter()
+        actions = self.policy.act_batch(obs, instructions, episodes)
+        self.seconds += time.perf_counter() - t0
+        return actions
+
+
 def profile_evaluation(policy: Policy, suites, episodes: int) -> dict[str, float]:
-    """Where an evaluation goes, in seconds (cProfile, so Python is somewhat inflated): physics
-    (mj_step), rendering (scene update, render, pixel read-back), the policy (predict_chunks),
-    and the rest (the env's and the harness's Python)."""
-    import cProfile
-    import pstats
-    prof = cProfile.Profile()
+    """Where an evaluation goes, wall-clock seconds: the policy (act_batch) and the rest, the
+    envs stepping in their threads plus the harness (sim_tasks.py bench splits an env step)."""
+    timed = TimedPolicy(policy)
     t0 = time.perf_counter()
-    prof.enable()
-    res = sim_tasks.evaluate(policy, suites, episodes, log=lambda *_: None)
-    prof.disable()
+    res = sim_tasks.evaluate(timed, suites, episodes, log=lambda *_: None)
     total = time.perf_counter() - t0
-    stats = pstats.Stats(prof).stats                # (file, line, name) -> (cc, nc, tt, ct, ..)
-
-    def own(*names):
-        return sum(v[2] for k, v in stats.items() if any(n in k[2] for n in names))
-
-    out = {"physics": own("mj_step"), "rendering": own("mjr_render", "mjr_readPixels",
-                                                      "mjv_updateScene", "make_current"),
-           "policy": max(v[3] for k, v in stats.items() if k[2] == "predict_chunks")}
-    steps = sum(len(sim_tasks.TASKS[s]) * episodes for s in suites)
-    return {**out, "rest": total - sum(out.values()), "total": total, "episodes": steps,
+    return {"policy": timed.seconds, "envs and harness": total - timed.seconds, "total": total,
+            "episodes": sum(len(sim_tasks.TASKS[s]) * episodes for s in suites),
             "success": res["avg"]}
 
 
@@ -2684,8 +2690,8 @@ def cmd_bench(args) -> int:
         p = profile_evaluation(load_policy(args.ckpt), suites, args.episodes)
         print(f"where an evaluation goes ({p['episodes']} episodes of {', '.join(suites)}, "
               f"{p['total']:.1f} s, success {100 * p['success']:.1f}%):")
-        for name in ("physics", "rendering", "policy", "rest"):
-            print(f"  {name:10s} {p[name]:6.1f} s  {100 * p[name] / p['total']:4.0f}%")
+        for name in ("policy", "envs and harness"):
+            print(f"  {name:16s} {p[name]:6.1f} s  {100 * p[name] / p['total']:4.0f}%")
     return 0
 
 

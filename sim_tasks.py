@@ -1068,6 +1068,19 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
             log(f"env, Mesa worker threads (reference): {float(out.stdout.split()[-1]):.0f} steps/s")
         result["env_steps_per_s"] = env_steps_per_s(task, image_size)
         log(f"env, one: {result['env_steps_per_s']:.0f} steps/s")
+    env = TaskEnv(task, image_size)
+    env.reset(0)
+    t0 = time.perf_counter()
+    for i in range(300):
+        env.step(np.r_[np.zeros(6), 1.0], render=False)
+    t1 = time.perf_counter()
+    for i in range(300):
+        env.observe()
+    t2 = time.perf_counter()
+    env.close()
+    result["ms_physics_and_python"], result["ms_rendering"] = (t1 - t0) / 0.3, (t2 - t1) / 0.3
+    log(f"  one step: physics and Python {result['ms_physics_and_python']:.2f} ms, both cameras "
+        f"{result['ms_rendering']:.2f} ms")
     result["pool_steps_per_s"] = env_steps_per_s(task, image_size, envs=10)
     log(f"env, 10 in an EnvPool: {result['pool_steps_per_s']:.0f} steps/s")
     for task in all_tasks(suites):
