@@ -804,8 +804,7 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
 class BatchPolicy(Protocol):
     """What the harness needs of a policy (acvla.Policy is one)."""
 
-    image_size: int
-    """side S of the square images it reads"""
+    image_size: int                              # side S of the square images it reads
 
     def reset(self, episode_seeds: list[int]) -> None:
         """Start one episode per seed (e.g. empty action queues, fresh noise)."""
@@ -820,10 +819,8 @@ class BatchPolicy(Protocol):
 
 
 class EnvPool:
-    """n TaskEnvs of one task, each living in a thread of its own (an OpenGL context belongs to
-    the thread that made it), so that they step in parallel: MuJoCo's physics and rendering
-    release the GIL (2 envs: 1.75x the steps/s of one, here). Results are the same as stepping
-    them one by one: each env is deterministic and alone in its thread."""
+    """n TaskEnvs of one task, each in a thread of its own (an OpenGL context belongs to its
+    thread), stepping in parallel: MuJoCo's physics and rendering release the GIL."""
 
     def __init__(self, task_id: str, n: int, image_size: int):
         self.inboxes = [queue.Queue() for _ in range(n)]
@@ -865,10 +862,9 @@ class EnvPool:
 
 def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,
             place_instruction: str | None = None, swap_after: int = 10) -> list[tuple[str, int]]:
-    """One episode per seed -> TaskEnv.outcome() of each. `parallel` episodes are stepped in
-    lockstep, so the policy runs batched, and their envs step in parallel threads (EnvPool).
-    With place_instruction, an episode is told it instead of the task's instruction once its
-    fingers have been closed for swap_after steps."""
+    """One episode per seed -> TaskEnv.outcome() of each; `parallel` episodes in lockstep (the
+    policy runs batched, the envs in parallel). With place_instruction, an episode is told it
+    instead of the task's instruction once its fingers have been closed for swap_after steps."""
     pool = EnvPool(task_id, min(parallel, len(seeds)), policy.image_size)
     instruction, results = get_task(task_id).instruction, []
     for g in range(0, len(seeds), parallel):
@@ -903,8 +899,7 @@ def eval_episode_seeds(task: Task, episodes: int, seed: int = 0) -> list[int]:
 
 
 def chance_level(suite: str) -> float:
-    """Success of a competent but ungrounded policy: a random object to a random receptacle
-    (for two-object tasks, a random pair of objects), for the suite's scene."""
+    """Success of a competent policy that picks a random object (pair) and receptacle."""
     task = TASKS[suite][0]
     n_obj = sum(it.kind == "object" for it in SCENES[task.scene])
     n_rec = sum(it.kind == "receptacle" for it in SCENES[task.scene])
@@ -1025,16 +1020,17 @@ def render_task(task_id: str, out: str | Path, image_size: int = 128, seed: int 
     env.close()
 
 
-def env_steps_per_s(task_id: str, image_size: int, n: int = 1000, envs: int = 1) -> float:
-    """Steps/s of random actions with both cameras rendered every step; envs > 1 steps that
-    many envs in lockstep through an EnvPool, as the evaluation harness does."""
+def env_steps_per_s(task_id: str, image_size: int, n: int = 1000, envs: int = 1,
+                    render: bool = True) -> float:
+    """Steps/s of random actions, both cameras rendered every step (unless not render); envs > 1
+    steps that many envs in lockstep through an EnvPool, as the evaluation harness does."""
     rng = np.random.default_rng(0)
     actions = [np.r_[rng.uniform(-MAX_DPOS, MAX_DPOS, 3), np.zeros(3), rng.choice([-1, 1])]
                for _ in range(n // envs)]
     pool = EnvPool(task_id, envs, image_size)
 
     def advance(env, a):
-        return env.step(a) if env.steps < env.max_steps else env.reset(0)
+        return env.step(a, render) if env.steps < env.max_steps else env.reset(0)
 
     def all_steps(env):                      # one env: the whole loop in its own thread
         for a in actions:
@@ -1055,8 +1051,7 @@ def env_steps_per_s(task_id: str, image_size: int, n: int = 1000, envs: int = 1)
 def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITES, compare=False,
           log=print) -> dict:
     """Env steps/s with both cameras (one env, and 10 in an EnvPool), and expert success / time
-    per episode. compare: first the one-env figure with Mesa's worker threads (the renderer's
-    default), in a subprocess, alternated with this process's."""
+    per episode. compare: alternate with one env rendered with Mesa's worker threads."""
     task = all_tasks(suites)[0].id
     result = {"image_size": image_size, "tasks": {}}
     for rep in range(3 if compare else 1):
@@ -1068,19 +1063,9 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
             log(f"env, Mesa worker threads (reference): {float(out.stdout.split()[-1]):.0f} steps/s")
         result["env_steps_per_s"] = env_steps_per_s(task, image_size)
         log(f"env, one: {result['env_steps_per_s']:.0f} steps/s")
-    env = TaskEnv(task, image_size)
-    env.reset(0)
-    t0 = time.perf_counter()
-    for i in range(300):
-        env.step(np.r_[np.zeros(6), 1.0], render=False)
-    t1 = time.perf_counter()
-    for i in range(300):
-        env.observe()
-    t2 = time.perf_counter()
-    env.close()
-    result["ms_physics_and_python"], result["ms_rendering"] = (t1 - t0) / 0.3, (t2 - t1) / 0.3
-    log(f"  one step: physics and Python {result['ms_physics_and_python']:.2f} ms, both cameras "
-        f"{result['ms_rendering']:.2f} ms")
+    physics = 1e3 / env_steps_per_s(task, image_size, render=False)
+    log(f"  a step: physics and Python {physics:.2f} ms, both cameras "
+        f"{1e3 / result['env_steps_per_s'] - physics:.2f} ms")
     result["pool_steps_per_s"] = env_steps_per_s(task, image_size, envs=10)
     log(f"env, 10 in an EnvPool: {result['pool_steps_per_s']:.0f} steps/s")
     for task in all_tasks(suites):
