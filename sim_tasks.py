@@ -505,11 +505,9 @@ class TaskEnv:
         return self.model.body(name).pos.copy()
 
     def touching_fingers(self, obj: str) -> bool:
-        g = self._obj_geom[obj]
-        for c in self.data.contact[:self.data.ncon]:
-            if (c.geom1 == g and c.geom2 in self._finger_geoms) or (c.geom2 == g and c.geom1 in self._finger_geoms):
-                return True
-        return False
+        g, c, fingers = self._obj_geom[obj], self.data.contact, list(self._finger_geoms)
+        return bool(((c.geom1 == g) & np.isin(c.geom2, fingers)
+                     | (c.geom2 == g) & np.isin(c.geom1, fingers)).any())
 
     def in_receptacle(self, obj: str, rec: str) -> bool:
         """The object rests in/on the receptacle and the gripper has let go of it."""
@@ -631,13 +629,10 @@ class ScriptedExpert:
 
 
 def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float = 0.0) -> dict:
-    """One expert episode. Returns the episode dict of the demo format (see save_demo).
-
-    action_noise (m, std per axis and step): DART-style (Laskey et al. 2017) perturbation of the
-    EXECUTED motion; the recorded action stays the expert's own, which reacts to where the hand
-    really is. A scripted expert never errs, so clean demos hold no example of coming back to the
-    path, and a policy that is 1-2 cm off (it will be) has never seen what to do. The noise fades
-    within NOISE_FADE of each waypoint so grasps and releases stay exact."""
+    """One expert episode -> the episode dict of the demo format (see save_demo).
+    action_noise (m, std per axis and step): DART (Laskey et al. 2017) kicks of the EXECUTED
+    motion, while the recorded action stays the expert's reaction, so the demos show how to come
+    back to the path (README); the kicks fade within NOISE_FADE of a waypoint."""
     obs = env.reset(seed)
     expert = ScriptedExpert(env, np.random.default_rng([seed, 1]))
     kick = np.random.default_rng([seed, 2])
@@ -750,10 +745,8 @@ def load_demo_dir(folder: str | Path) -> list[dict]:
 
 def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, image_size: int = DEFAULT_IMAGE_SIZE,
                    seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, log=print) -> list[dict]:
-    """Expert demos for every task of the suites into `out` (skipping files already there, so an
-    interrupted run resumes). Episode seeds are seed*100003 + task offset + i: deterministic.
-    action_noise: see run_expert (DART); the benchmark's demos use DEMO_ACTION_NOISE.
-    A failed expert episode is not saved; it is counted and the next seed is tried."""
+    """Expert demos of every task of the suites into `out`, skipping files already there (an
+    interrupted run resumes); seeds seed*100003 + task offset + i; failed episodes not saved."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = all_tasks(suites)
@@ -819,10 +812,13 @@ class BatchPolicy(Protocol):
 
 
 class EnvPool:
-    """n TaskEnvs of one task, each in a thread of its own (an OpenGL context belongs to its
-    thread), stepping in parallel: MuJoCo's physics and rendering release the GIL."""
+    """n TaskEnvs of one task, each in its own thread (its GL context's), stepping in parallel
+    (MuJoCo releases the GIL); with a windowing GL (glfw) one by one in the caller's thread."""
 
-    def __init__(self, task_id: str, n: int, image_size: int):
+    def __init__(self, task_id: str, n: int, image_size: int, threaded: bool | None = None):
+        threaded = os.environ.get("MUJOCO_GL") in ("egl", "osmesa") if threaded is None else threaded
+        self.envs = [] if threaded else [TaskEnv(task_id, image_size) for _ in range(n)]
+        n = n if threaded else 0
         self.inboxes = [queue.Queue() for _ in range(n)]
         self.outboxes = [queue.Queue() for _ in range(n)]
         self.threads = [threading.Thread(target=self._serve, daemon=True,
@@ -845,6 +841,8 @@ class EnvPool:
     def run(self, jobs: list, rows: list[int] | None = None) -> list:
         """jobs[k](env of rows[k]) for every k, in parallel -> their results in order."""
         rows = list(range(len(jobs))) if rows is None else rows
+        if self.envs:
+            return [job(self.envs[r]) for job, r in zip(jobs, rows)]
         for job, r in zip(jobs, rows):
             self.inboxes[r].put(job)
         results = [self.outboxes[r].get() for r in rows]
@@ -858,6 +856,8 @@ class EnvPool:
             inbox.put(None)
         for t in self.threads:
             t.join()
+        for env in self.envs:
+            env.close()
 
 
 def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,

@@ -190,6 +190,24 @@ def test_sim_bad_names_and_sizes_give_clear_errors():
     assert r.returncode == 2 and "error: unknown task" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_sim_env_pool_threads_change_nothing():
+    runs = []
+    for threaded in (True, False):
+        pool = sim_tasks.EnvPool("goal/0", 3, 32, threaded=threaded)
+        obs = pool.run([lambda env, s=s: env.reset(s) for s in (4, 5, 6)])
+        steps = pool.run([lambda env: env.step(np.r_[0.01, 0, -0.01, 0, 0, 0, 1])] * 2, [2, 0])
+        runs.append((obs, steps, pool.run([lambda env: env.outcome()] * 3)))
+        pool.close()
+    (o1, s1, r1), (o2, s2, r2) = runs
+    assert all(np.array_equal(a["third"], b["third"]) for a, b in zip(o1, o2)) and r1 == r2
+    assert all(np.array_equal(a[0]["wrist"], b[0]["wrist"]) and a[1:] == b[1:]
+               for a, b in zip(s1, s2))
+    pool = sim_tasks.EnvPool("goal/0", 1, 32)
+    with pytest.raises(ValueError, match="7 finite numbers"):        # raised in the caller
+        pool.run([lambda env: env.step([0.0])])
+    pool.close()
+
+
 def test_sim_cli_list_json():
     r = subprocess.run([sys.executable, "sim_tasks.py", "list", "--json"], capture_output=True, text=True, check=True)
     table = json.loads(r.stdout)
