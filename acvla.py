@@ -2554,30 +2554,40 @@ def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> d
     a synthetic dataset of the default's size, each part of the forward pass (timed by module
     hooks), backward, gradient clipping, optimiser, EMA."""
     rng, S, M = np.random.default_rng(0), cfg.image_size, 22000
-    ds = DemoDataset(rng.integers(0, 256, (M, S, S, 3), np.uint8),
-                     rng.integers(0, 256, (M, S, S, 3), np.uint8),
-                     rng.normal(size=(M, 7)).astype(np.float32),
-                     rng.normal(size=(M, 7)).astype(np.float32), np.zeros(M, bool),
-                     np.array([[0, M]]), np.stack([np.arange(M), np.full(M, M), np.zeros(M),
-                                                   np.zeros(M), np.zeros(M)], 1).astype(np.int64),
-                     ["put the red cube in the bowl"], compute_norm_stats(np.zeros((2, 7)),
-                                                                          np.zeros((2, 7))),
-                     cfg.horizon, [], [])
-    tokens = torch.randint(2, cfg.vocab_size, (1, 8))
+    rows = np.zeros((M, 5), np.int64)
+    rows[:, SAMPLE_STEP], rows[:, SAMPLE_END] = np.arange(M), M
+    ds = DemoDataset(third=rng.integers(0, 256, (M, S, S, 3), np.uint8),
+                     wrist=rng.integers(0, 256, (M, S, S, 3), np.uint8),
+                     state=np.zeros((M, 7), np.float32), actions=np.zeros((M, 7), np.float32),
+                     mask=np.zeros(M, bool), episodes=np.array([[0, M]]), samples=rows,
+                     instructions=["put the red cube in the bowl"], horizon=cfg.horizon,
+                     stats=compute_norm_stats(np.zeros((2, 7)), np.zeros((2, 7))),
+                     dropped=[], left_out=[])
+    tokens = torch.randint(2, cfg.vocab_size, (batch, 8))
     model = VLAPolicy(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=True)
-    ema = [p.detach().clone() for p in model.parameters()]
+    params = list(model.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-4, fused=True)
+    ema = [p.detach().clone() for p in params]
     g = torch.Generator().manual_seed(0)
-    times: dict[str, list[float]] = {}
     parts = {"third CNN": [model.cam_third], "wrist CNN": [model.cam_wrist],
              "text + FiLM reader": [model.text, model.film_reader],
              "trunk": list(model.trunk), "DiT head": list(model.head)}
+    times: dict[str, list[float]] = {name: [] for name in parts}
     started: dict[str, float] = {}
-    for name, mods in parts.items():
-        for m in mods:
-            m.register_forward_pre_hook(lambda *_, n=name: started.__setitem__(n, time.perf_counter()))
-            m.register_forward_hook(lambda *_, n=name: times.setdefault(n, [0.0]).__setitem__(
-                -1, times[n][-1] + time.perf_counter() - started[n]))
+
+    def clock(name):                   # forward hooks adding a module's time to times[name][-1]
+        def start(*_):
+            started[name] = time.perf_counter()
+
+        def stop(*_):
+            times[name][-1] += time.perf_counter() - started[name]
+        return start, stop
+
+    for name, modules in parts.items():
+        start, stop = clock(name)
+        for m in modules:
+            m.register_forward_pre_hook(start)
+            m.register_forward_hook(stop)
 
     def timed(name, fn):
         t0 = time.perf_counter()
@@ -2585,21 +2595,20 @@ def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> d
         times.setdefault(name, []).append(time.perf_counter() - t0)
         return out
 
-    for it in range(3 + iters):
-        for n in parts:
-            times.setdefault(n, []).append(0.0)
+    for _ in range(3 + iters):         # the first 3 warm up
+        for name in parts:
+            times[name].append(0.0)
         b = timed("collate", lambda: collate(ds, rng.integers(0, M, batch)))
-        x = timed("model_inputs", lambda: model_inputs(b["third"], b["wrist"], b["state"],
-                                                       tokens.expand(batch, -1), ds.stats, "cpu",
-                                                       0.2, g))
+        x = timed("model_inputs", lambda: model_inputs(b["third"], b["wrist"], b["state"], tokens,
+                                                       ds.stats, "cpu", 0.2, g))
         x.update(actions=b["actions"], mask_wrist=b["mask_wrist"])
         loss = timed("forward (all)", lambda: model(x, g))
         opt.zero_grad(set_to_none=True)
         timed("backward", loss.backward)
-        timed("clip", lambda: torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True))
+        timed("clip", lambda: torch.nn.utils.clip_grad_norm_(params, 1.0, foreach=True))
         timed("optimiser", opt.step)
         with torch.no_grad():
-            timed("EMA", lambda: update_ema(ema, list(model.parameters()), 0.999))
+            timed("EMA", lambda: update_ema(ema, params, 0.999))
     return {k: 1e3 * float(np.median(v[3:])) for k, v in times.items()}
 
 

@@ -1083,9 +1083,13 @@ def test_model_flow_overfit_recovers_chunks(_model_one_thread):
 
 
 def test_model_bench_runs():
-    r = bench_model(PolicyConfig.tiny(), batch=4, iters=2)
-    assert set(r) == {"params", "ms_per_chunk", "train_samples_per_s"}
-    assert r["params"] > 0 and r["ms_per_chunk"] > 0 and r["train_samples_per_s"] > 0
+    for plain in (False, True):
+        r = bench_model(PolicyConfig.tiny(), batch=4, iters=2, plain=plain)
+        assert set(r) == {"params", "ms_per_chunk", "train_samples_per_s"}
+        assert r["params"] > 0 and r["ms_per_chunk"] > 0 and r["train_samples_per_s"] > 0
+    p = acvla.profile_train_step(PolicyConfig.tiny(image_size=32), batch=4, iters=1)
+    assert {"third CNN", "trunk", "DiT head", "backward", "optimiser", "EMA"} <= set(p)
+    assert 0 < p["third CNN"] < p["forward (all)"]
 
 
 # ==============================================================================================
