@@ -36,6 +36,7 @@ Conventions (the demo format of sim_tasks.save_demo):
 from __future__ import annotations
 
 import argparse
+import http.client
 import inspect
 import json
 import math
@@ -133,6 +134,7 @@ class LLMConfig:
               "give an http(s) base URL such as http://127.0.0.1:8000/v1")
         check(bool(self.model), "--llm-model", "name the served model")
         check(self.timeout_s > 0, f"--llm-timeout {self.timeout_s}", "must be > 0 seconds")
+        check(self.retries >= 0 and self.backoff_s >= 0, "LLM retries and backoff", ">= 0")
 
 
 @dataclass
@@ -167,6 +169,7 @@ class PolicyConfig:
         self.cnn_strides = tuple(self.cnn_strides)
         check(32 <= self.image_size <= 96, f"--image-size {self.image_size}",
               "use 32..96 px (or change cnn_strides)")
+        check(self.proprio in ("gripper", "full"), f"proprio {self.proprio!r}", "gripper or full")
 
     @property
     def image_tokens(self) -> int:
@@ -187,7 +190,7 @@ PROPRIO = ("gripper", "full")
 
 @dataclass
 class TrainConfig:
-    """One training run. `--tiny` swaps in tiny_train_config(): the one size dial."""
+    """One training run. `--tiny` starts from TINY instead (the one size dial)."""
 
     demos: str = "data/demos"
     """demo folder; generated with the simulator's expert when it has no index.json"""
@@ -250,6 +253,10 @@ class TrainConfig:
         check(0 < self.mask_prob <= 1, f"--mask-prob {self.mask_prob}",
               "a probability in (0, 1]; --no-mask switches masking off")
         check(self.proprio in PROPRIO, f"--proprio {self.proprio}", "use gripper or full")
+        check(32 <= self.image_size <= 96, f"--image-size {self.image_size}", "use 32..96 px")
+        check(self.image_shift >= 0 and self.state_noise >= 0 and self.lr > 0,
+              f"--image-shift {self.image_shift} --state-noise {self.state_noise} --lr {self.lr}",
+              "shift and noise must be >= 0, the learning rate > 0")
         check(0 <= self.ema < 1, f"--ema {self.ema}", "a decay in [0, 1), e.g. 0.999; 0 = off")
         if isinstance(self.align, dict):               # as stored in a checkpoint
             self.align = AlignConfig(**self.align)
@@ -557,7 +564,7 @@ def chat_completion(cfg: LLMConfig, messages: list[dict]) -> str:
                 raise LLMError(cause) from None
         except (KeyError, IndexError, TypeError, json.JSONDecodeError):
             raise LLMError(f"{url}: the reply has no choices[0].message.content") from None
-        except (urllib.error.URLError, OSError) as e:     # refused, reset, timed out
+        except (urllib.error.URLError, OSError, http.client.HTTPException) as e:  # refused..
             reason = getattr(e, "reason", e)
             cause = (f"no reply from {url} within {cfg.timeout_s:g} s"
                      if isinstance(reason, TimeoutError) else f"cannot reach {url} ({reason})")
@@ -1197,7 +1204,7 @@ def collate(ds: DemoDataset, rows: np.ndarray) -> dict:
 #   Np prefix tokens = Ni (third) + Ni (wrist) + Nt (text) + 1 (state)
 #   nh attention heads, hd head dim
 #
-# Inputs (model_inputs produces exactly this):
+# Inputs (model_inputs makes the first four from observations; training adds the last two):
 #   third, wrist  uint8   (B, S, S, 3)   RGB
 #   state         float32 (B, Q)         normalised
 #   tokens        int64   (B, L)         0 = PAD, 1 = UNK, from Tokenizer.encode
@@ -1714,6 +1721,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     check(demos[0]["third"].shape[1] == cfg.image_size, f"{folder}", f"holds "
           f"{demos[0]['third'].shape[1]} px demos, --image-size is {cfg.image_size}; use another "
           f"--demos folder")
+    per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t in
+                {d["meta"].get("task") for d in demos}}
+    check(set(per_task.values()) == {cfg.demos_per_task}, f"{folder}", f"holds "
+          f"{sorted(set(per_task.values()))} demos per task, --demos-per-task is "
+          f"{cfg.demos_per_task}; use another --demos folder")
     if demos[0]["meta"].get("action_noise", 0.0) != sim_tasks.DEMO_ACTION_NOISE:
         warnings.warn(f"{folder}: demos made with another action noise than the benchmark's "
                       f"{sim_tasks.DEMO_ACTION_NOISE} m; expect other numbers than README's")
@@ -1748,7 +1760,7 @@ def set_aside(out: Path, log) -> None:
                                                                            ".jsonl")]
     if old:
         stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(old[0].stat().st_mtime))
-        (out / f"old-{stamp}").mkdir()
+        (out / f"old-{stamp}").mkdir(exist_ok=True)
         for p in old:
             os.replace(p, out / f"old-{stamp}" / p.name)
         log(f"{out} held an earlier run: moved to {out / f'old-{stamp}'} (--resume continues one)")
@@ -1773,15 +1785,15 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     say = log if rank == 0 else (lambda *a, **k: None)
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            set_aside(out, say)
     if world > 1 and rank != 0:
         torch.distributed.barrier()            # rank 0 generates the demos first
     ds = prepare_dataset(cfg, decomposer or RuleDecomposer(), log=say)
     if world > 1 and rank == 0:
         torch.distributed.barrier()
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            set_aside(out, say)
 
     tokenizer = Tokenizer.build(ds.instructions)
     instr_tokens = tokenizer.encode(ds.instructions)                       # (n_instr, L)
@@ -1798,6 +1810,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         changed = [k for k, v in recipe(cfg).items() if recipe(ck["train_config"]).get(k) != v]
         check(not changed, f"--resume {ckpt_path}", f"trained with other settings "
               f"({', '.join(changed)}); resume with the same flags")
+        check(ck["vocab"] == tokenizer.vocab and ck["norm"] == ds.stats, f"--resume {ckpt_path}",
+              f"the demos in {cfg.demos} are not the ones it was trained on")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         for e, v in zip(ema or [], ck["ema"]):
@@ -1906,7 +1920,7 @@ class Policy:
     def __init__(self, ck: dict, device="cpu", use_ema: bool = True, exec_steps: int | None = None,
                  mask_at_inference: bool = False, views: str = "both", seed: int = 0):
         self.cfg = PolicyConfig(**ck["policy_config"])
-        self.exec_steps = exec_steps or ck["exec_steps"]
+        self.exec_steps = ck["exec_steps"] if exec_steps is None else exec_steps
         check(1 <= self.exec_steps <= self.cfg.horizon, f"--exec-steps {self.exec_steps}",
               f"between 1 and the horizon {self.cfg.horizon}")
         check(views in VIEWS, f"--views {views}", f"choose from {', '.join(VIEWS)}")
@@ -1939,8 +1953,13 @@ class Policy:
         if self.views != "both":                     # Table 3: a black camera
             (third if self.views == "no_third" else wrist).zero_()
         state = np.stack([np.r_[o["ee_pose"], o["gripper"]] for o in obs])  # (B, 7) raw
-        x = model_inputs(third, wrist, state, self.tokenizer.encode(instructions), self.stats,
-                         self.device)
+        check(third.shape[1:] == (self.image_size, self.image_size, 3) and third.dtype ==
+              torch.uint8 and wrist.shape == third.shape, f"camera images {tuple(third.shape)}",
+              f"this policy reads uint8 ({self.image_size}, {self.image_size}, 3) from both cameras")
+        tokens = self.tokenizer.encode(instructions)                        # (B, L)
+        check(tokens.shape[1] <= self.cfg.max_text_len, f"an instruction of {tokens.shape[1]} "
+              f"words", f"this policy reads at most {self.cfg.max_text_len}")
+        x = model_inputs(third, wrist, state, tokens, self.stats, self.device)
         mask = torch.full((len(obs),), self.mask_at_inference, device=self.device)
         a = self.model.sample_actions(x["third"], x["wrist"], x["state"], x["tokens"], noise,
                                       mask)                                 # (B, H, 7)
@@ -2646,8 +2665,10 @@ def profile_evaluation(policy: Policy, suites, episodes: int) -> dict[str, float
 def cmd_ablate(args) -> int:
     base = config_from_args(TrainConfig, args, **(TINY if args.tiny else {}))
     root = args.root or ("runs/ablation_tiny" if args.tiny else "runs/ablation")
-    episodes = args.eval_episodes or (2 if args.tiny else 10)
+    episodes = args.eval_episodes if args.eval_episodes is not None else 2 if args.tiny else 10
     check(episodes >= 1, f"--eval-episodes {episodes}", "must be >= 1")
+    unknown = [r for r in args.view_rows.split(",") if r and r not in ABLATION_ROWS]
+    check(not unknown, f"--view-rows {','.join(unknown)}", f"choose from {', '.join(ABLATION_ROWS)}")
     ablate(base, [r.strip() for r in args.rows.split(",")], parse_ints(args.seeds, "--seeds"),
            episodes, [r for r in args.view_rows.split(",") if r], args.probe_episodes, root,
            args.results or (root if args.tiny else "results"))

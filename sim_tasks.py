@@ -816,9 +816,10 @@ class EnvPool:
     (MuJoCo releases the GIL); with a windowing GL (glfw) one by one in the caller's thread."""
 
     def __init__(self, task_id: str, n: int, image_size: int, threaded: bool | None = None):
-        threaded = os.environ.get("MUJOCO_GL") in ("egl", "osmesa") if threaded is None else threaded
-        self.envs = [] if threaded else [TaskEnv(task_id, image_size) for _ in range(n)]
-        n = n if threaded else 0
+        self.threaded = os.environ.get("MUJOCO_GL") in ("egl", "osmesa") if threaded is None \
+            else threaded
+        self.envs = [] if self.threaded else [TaskEnv(task_id, image_size) for _ in range(n)]
+        n = n if self.threaded else 0
         self.inboxes = [queue.Queue() for _ in range(n)]
         self.outboxes = [queue.Queue() for _ in range(n)]
         self.threads = [threading.Thread(target=self._serve, daemon=True,
@@ -826,11 +827,20 @@ class EnvPool:
                         for inbox, outbox in zip(self.inboxes, self.outboxes)]
         for t in self.threads:
             t.start()
-        self.run([lambda env: env] * n)                  # wait until every env is built
+        try:
+            self.run([lambda env: env] * n)              # wait until every env is built
+        except Exception:
+            self.close()
+            raise
 
     @staticmethod
     def _serve(task_id, image_size, inbox, outbox):
-        env = TaskEnv(task_id, image_size)
+        try:
+            env = TaskEnv(task_id, image_size)
+        except Exception as e:                       # e.g. no OpenGL: fail, never hang
+            while inbox.get() is not None:
+                outbox.put((None, e))
+            return
         while (job := inbox.get()) is not None:
             try:
                 outbox.put((job(env), None))
@@ -841,7 +851,7 @@ class EnvPool:
     def run(self, jobs: list, rows: list[int] | None = None) -> list:
         """jobs[k](env of rows[k]) for every k, in parallel -> their results in order."""
         rows = list(range(len(jobs))) if rows is None else rows
-        if self.envs:
+        if not self.threaded:
             return [job(self.envs[r]) for job, r in zip(jobs, rows)]
         for job, r in zip(jobs, rows):
             self.inboxes[r].put(job)
@@ -860,37 +870,40 @@ class EnvPool:
             env.close()
 
 
+HELD_BELOW = 0.06   # m: a finger opening below this holds an object (fully open is 0.07)
+
+
 def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,
             place_instruction: str | None = None, swap_after: int = 10) -> list[tuple[str, int]]:
     """One episode per seed -> TaskEnv.outcome() of each; `parallel` episodes in lockstep (the
     policy runs batched, the envs in parallel). With place_instruction, an episode is told it
     instead of the task's instruction once its fingers have been closed for swap_after steps."""
     pool = EnvPool(task_id, min(parallel, len(seeds)), policy.image_size)
-    instruction, results = get_task(task_id).instruction, []
-    for g in range(0, len(seeds), parallel):
-        group = seeds[g:g + parallel]
-        obs = pool.run([lambda env, s=s: env.reset(s) for s in group])
-        policy.reset(group)
-        live = list(range(len(group)))
-        closed_for = [0] * len(group)           # steps with closed fingers; latched once swapped
-        while live:
-            told = [place_instruction if place_instruction and closed_for[i] >= swap_after
-                    else instruction for i in live]
-            actions = policy.act_batch([obs[i] for i in live], told, live)
-            steps = pool.run([lambda env, a=a, r=policy.needs_images(i): env.step(a, render=r)
-                              for i, a in zip(live, actions)], live)
-            for i, (o, _, done) in zip(list(live), steps):
-                obs[i] = o
-                held = closed_for[i] >= swap_after or o["gripper"] < HELD_BELOW
-                closed_for[i] = closed_for[i] + 1 if held else 0
-                if done:
-                    live.remove(i)
-        results += pool.run([lambda env: env.outcome()] * len(group))
-    pool.close()
+    try:
+        instruction, results = get_task(task_id).instruction, []
+        for g in range(0, len(seeds), parallel):
+            group = seeds[g:g + parallel]
+            obs = pool.run([lambda env, s=s: env.reset(s) for s in group])
+            policy.reset(group)
+            live = list(range(len(group)))
+            closed_for = [0] * len(group)       # steps with closed fingers; latched once swapped
+            while live:
+                told = [place_instruction if place_instruction and closed_for[i] >= swap_after
+                        else instruction for i in live]
+                actions = policy.act_batch([obs[i] for i in live], told, live)
+                render = [policy.needs_images(i) for i in live]
+                steps = pool.run([lambda env, a=a, r=r: env.step(a, render=r)
+                                  for a, r in zip(actions, render)], live)
+                for i, (o, _, done) in zip(list(live), steps):
+                    obs[i] = o
+                    held = closed_for[i] >= swap_after or o["gripper"] < HELD_BELOW
+                    closed_for[i] = closed_for[i] + 1 if held else 0
+                    if done:
+                        live.remove(i)
+            results += pool.run([lambda env: env.outcome()] * len(group))
+    finally:
+        pool.close()
     return results
-
-
-HELD_BELOW = 0.06   # m: a finger opening below this holds an object (fully open is 0.07)
 
 
 def eval_episode_seeds(task: Task, episodes: int, seed: int = 0) -> list[int]:
@@ -1036,16 +1049,17 @@ def env_steps_per_s(task_id: str, image_size: int, n: int = 1000, envs: int = 1,
         for a in actions:
             advance(env, a)
 
-    pool.run([lambda env: env.reset(0)] * envs)
-    t0 = time.perf_counter()
-    if envs == 1:
-        pool.run([all_steps])
-    else:
-        for a in actions:
-            pool.run([lambda env: advance(env, a)] * envs)
-    rate = len(actions) * envs / (time.perf_counter() - t0)
-    pool.close()
-    return rate
+    try:
+        pool.run([lambda env: env.reset(0)] * envs)
+        t0 = time.perf_counter()
+        if envs == 1:
+            pool.run([all_steps])
+        else:
+            for a in actions:
+                pool.run([lambda env: advance(env, a)] * envs)
+        return len(actions) * envs / (time.perf_counter() - t0)
+    finally:
+        pool.close()
 
 
 def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITES, compare=False,
@@ -1059,8 +1073,13 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
             env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
             code = f"import sim_tasks; print(sim_tasks.env_steps_per_s('{task}', {image_size}))"
             out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                                 env={**env, "LP_NUM_THREADS_UNSET": "1"}, cwd=Path(__file__).parent)
-            log(f"env, Mesa worker threads (reference): {float(out.stdout.split()[-1]):.0f} steps/s")
+                                 env={**env, "LP_NUM_THREADS_UNSET": "1"},
+                                 cwd=Path(__file__).parent)
+            if out.returncode:
+                raise RuntimeError(f"the reference run failed: {out.stderr.strip()[-300:]}")
+            result["reference_steps_per_s"] = float(out.stdout.split()[-1])
+            log(f"env, Mesa worker threads (reference): {result['reference_steps_per_s']:.0f} "
+                f"steps/s")
         result["env_steps_per_s"] = env_steps_per_s(task, image_size)
         log(f"env, one: {result['env_steps_per_s']:.0f} steps/s")
     physics = 1e3 / env_steps_per_s(task, image_size, render=False)

@@ -1300,7 +1300,11 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
            (["eval", "--ckpt", ckpt, "--suites", ""], "--suites ''"),
            (["eval", "--ckpt", ckpt, "--out", str(tmp_path / "missing" / "x.json")], "--out"),
            (["eval", "--ckpt", ckpt, "--device", "nonsense"], "--device nonsense"),
-           (["train", "--steps", "0"], "--steps 0"), (["train", "--sub-ratio", "2"], "--sub-ratio")]
+           (["train", "--steps", "0"], "--steps 0"), (["train", "--sub-ratio", "2"], "--sub-ratio"),
+           (["train", "--image-size", "128"], "--image-size 128"),
+           (["train", "--tiny", "--demos", str(_train_demos), "--out", str(tmp_path / "x")],
+            "demos per task"),
+           (["eval", "--ckpt", ckpt, "--exec-steps", "0"], "--exec-steps 0")]
     if not torch.cuda.is_available():
         bad.append((["eval", "--ckpt", ckpt, "--device", "cuda"], "no CUDA"))
     for argv, says in bad:
@@ -1320,8 +1324,8 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
 def test_cli_ctrl_c_in_training_saves_and_says_how_to_resume(_train_demos, tmp_path):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "acvla.py", "train", "--tiny", "--demos",
-                          str(_train_demos), "--steps", "100000", "--log-every", "5", "--out",
-                          str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          str(_train_demos), "--demos-per-task", "1", "--steps", "100000",
+                          "--log-every", "5", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline = time.time() + 120
     while time.time() < deadline and not (p.stdout.readline() or "step").startswith("step"):
