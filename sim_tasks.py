@@ -30,14 +30,13 @@ import argparse
 import json
 import math
 import os
-import queue
 import subprocess
 import sys
-import threading
 import time
 import zipfile
 import zlib
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -48,6 +47,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platf
 # threads (1.3x per env step here), and pixel for pixel the same
 if not os.environ.get("LP_NUM_THREADS_UNSET"):                # bench --compare's reference
     os.environ.setdefault("LP_NUM_THREADS", "0")
+THREADED_GL = os.environ.get("MUJOCO_GL") in ("egl", "osmesa")   # contexts usable in any thread
 import mujoco  # noqa: E402  (after MUJOCO_GL is chosen)
 import numpy as np  # noqa: E402
 
@@ -815,59 +815,28 @@ class EnvPool:
     """n TaskEnvs of one task, each in its own thread (its GL context's), stepping in parallel
     (MuJoCo releases the GIL); with a windowing GL (glfw) one by one in the caller's thread."""
 
-    def __init__(self, task_id: str, n: int, image_size: int, threaded: bool | None = None):
-        self.threaded = os.environ.get("MUJOCO_GL") in ("egl", "osmesa") if threaded is None \
-            else threaded
-        self.envs = [] if self.threaded else [TaskEnv(task_id, image_size) for _ in range(n)]
-        n = n if self.threaded else 0
-        self.inboxes = [queue.Queue() for _ in range(n)]
-        self.outboxes = [queue.Queue() for _ in range(n)]
-        self.threads = [threading.Thread(target=self._serve, daemon=True,
-                                         args=(task_id, image_size, inbox, outbox))
-                        for inbox, outbox in zip(self.inboxes, self.outboxes)]
-        for t in self.threads:
-            t.start()
+    def __init__(self, task_id: str, n: int, image_size: int, threaded: bool = THREADED_GL):
+        self.workers = [ThreadPoolExecutor(1) for _ in range(n)] if threaded else []
+        self.envs = [None] * n
         try:
-            self.run([lambda env: env] * n)              # wait until every env is built
-        except Exception:
+            self.envs = self.run([lambda _: TaskEnv(task_id, image_size)] * n)
+        except Exception:                            # e.g. no OpenGL: one error, no thread left
             self.close()
             raise
 
-    @staticmethod
-    def _serve(task_id, image_size, inbox, outbox):
-        try:
-            env = TaskEnv(task_id, image_size)
-        except Exception as e:                       # e.g. no OpenGL: fail, never hang
-            while inbox.get() is not None:
-                outbox.put((None, e))
-            return
-        while (job := inbox.get()) is not None:
-            try:
-                outbox.put((job(env), None))
-            except Exception as e:                   # raised again in the caller's thread
-                outbox.put((None, e))
-        env.close()
-
     def run(self, jobs: list, rows: list[int] | None = None) -> list:
-        """jobs[k](env of rows[k]) for every k, in parallel -> their results in order."""
+        """jobs[k](env of rows[k]) for every k, each in its env's thread -> results in order."""
         rows = list(range(len(jobs))) if rows is None else rows
-        if not self.threaded:
+        if not self.workers:
             return [job(self.envs[r]) for job, r in zip(jobs, rows)]
-        for job, r in zip(jobs, rows):
-            self.inboxes[r].put(job)
-        results = [self.outboxes[r].get() for r in rows]
-        for _, error in results:
-            if error is not None:
-                raise error
-        return [value for value, _ in results]
+        futures = [self.workers[r].submit(job, self.envs[r]) for job, r in zip(jobs, rows)]
+        return [f.result() for f in futures]
 
     def close(self) -> None:
-        for inbox in self.inboxes:
-            inbox.put(None)
-        for t in self.threads:
-            t.join()
-        for env in self.envs:
-            env.close()
+        built = [r for r, env in enumerate(self.envs) if env is not None]
+        self.run([lambda env: env.close()] * len(built), built)
+        for w in self.workers:
+            w.shutdown()
 
 
 HELD_BELOW = 0.06   # m: a finger opening below this holds an object (fully open is 0.07)
