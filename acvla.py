@@ -1074,12 +1074,12 @@ class DemoDataset:
 
 
 def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
-                  align: AlignConfig | None = None, stats: dict | None = None) -> DemoDataset:
+                  align: AlignConfig | None = None) -> DemoDataset:
     """D_full and D_sub from demos and their alignments (align_demos).
 
     Demos that are empty, hold NaN/inf or have no usable instruction are dropped (.dropped);
-    demos the aligner left out keep their full-demo samples (.left_out). stats: reuse a
-    checkpoint's; None computes them on these demos. The images are copied once.
+    demos the aligner left out keep their full-demo samples (.left_out). The images are
+    copied once.
     """
     keep, dropped = [], []
     for i, d in enumerate(demos):
@@ -1129,9 +1129,8 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
         episodes.append((offset, offset + T))
         offset += T
     samples = np.concatenate(rows).astype(np.int64)                        # (n, 5)
-    stats = stats if stats is not None else compute_norm_stats(state, actions)
     return DemoDataset(third, wrist, state, actions, mask, np.array(episodes, np.int64), samples,
-                       list(vocab), stats, horizon, dropped, left_out)
+                       list(vocab), compute_norm_stats(state, actions), horizon, dropped, left_out)
 
 
 # "At each training step, mini-batches are sampled from D_full and D_sub with a fixed ratio":
@@ -1701,6 +1700,20 @@ def update_ema(ema: list[torch.Tensor], params: list[torch.Tensor], decay: float
     torch._foreach_lerp_(ema, params, 1 - decay)
 
 
+def optimise(net: nn.Module, opt, params: list, ema: list | None, batch: dict,
+             generator: torch.Generator, grad_clip: float, ema_decay: float) -> torch.Tensor:
+    """One training step: the loss of eq. 3, backward, gradient clipping, AdamW, EMA -> loss."""
+    loss = net(batch, generator)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, grad_clip, foreach=True)
+    opt.step()
+    if ema is not None:
+        with torch.no_grad():
+            update_ema(ema, params, ema_decay)
+    return loss
+
+
 def lr_at(step: int, lr: float, warmup: int, steps: int) -> float:
     """Linear warm-up to lr, then cosine decay to lr / 10 at `steps`."""
     if step < warmup:
@@ -1835,8 +1848,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                            ema=[e.cpu() for e in ema or []], optimizer=opt.state_dict(),
                            train_config=asdict(cfg), policy_config=asdict(pcfg),
                            vocab=tokenizer.vocab, norm=ds.stats, exec_steps=cfg.exec_steps,
-                           control_hz=round(1 / sim_tasks.CONTROL_DT),
-                           params=sum(p.numel() for p in model.parameters()))
+                           control_hz=round(1 / sim_tasks.CONTROL_DT))
             write_atomic(ckpt_path, lambda tmp: torch.save(payload, tmp))
 
     say(f"training {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters on "
@@ -1865,14 +1877,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
             lr = lr_at(step, cfg.lr, cfg.warmup, cfg.steps)
             for group in opt.param_groups:
                 group["lr"] = lr
-            loss = net(batch, noise)                                       # eq. 3
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True)
-            opt.step()
-            if ema is not None:
-                with torch.no_grad():
-                    update_ema(ema, params, cfg.ema)
+            loss = optimise(net, opt, params, ema, batch, noise, cfg.grad_clip, cfg.ema)
             losses.append(loss.item())
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.steps:
@@ -2320,7 +2325,8 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
     """Train cfg (resuming a partial run, reusing a finished one), then evaluate it on
     evaluation seed 0, so that rows are compared on identical episodes; both are reused when
     their recipe() fingerprint, exec_steps, episodes, views and suites match."""
-    path, ckpt = Path(cfg.out) / f"eval_{views}.json", Path(cfg.out) / "checkpoint.pt"
+    ckpt = Path(cfg.out) / "checkpoint.pt"
+    path = ckpt.with_name("eval.json" if views == "both" else f"eval_{views}.json")
     res = json.loads(path.read_text()) if path.exists() else {}
     if (res.get("format") == CKPT_FORMAT and recipe(res["train_config"]) == recipe(cfg)
             and (res["exec_steps"], res["episodes_per_seed"], res["views"], sorted(res["suites"]))
@@ -2551,17 +2557,17 @@ def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20, plain: bool
         lat.append(time.perf_counter() - t0)
     for _ in range(3 + iters):
         t0 = time.perf_counter()
-        loss = model(data, g)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=not plain)
-        opt.step()
-        with torch.no_grad():
-            if plain:
+        if plain:                                   # the textbook loop, for --compare
+            loss = model(data, g)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=False)
+            opt.step()
+            with torch.no_grad():
                 for e, p in zip(ema, model.parameters()):
                     e.lerp_(p, 1e-3)
-            else:
-                update_ema(ema, list(model.parameters()), 0.999)
+        else:
+            optimise(model, opt, list(model.parameters()), ema, data, g, 1.0, 0.999)
         step.append(time.perf_counter() - t0)
     return dict(params=sum(p.numel() for p in model.parameters()),
                 ms_per_chunk=1e3 * float(np.median(lat[5:])),

@@ -1405,7 +1405,7 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
                                                                   "view_rows": (), "probe_episodes": 0})
     assert not any(str(l).startswith("training") for l in logs)
     assert any(str(l).startswith("evaluating") for l in logs)
-    stored = json.loads((tmp_path / "runs" / "raw" / "seed0" / "eval_both.json").read_text())
+    stored = json.loads((tmp_path / "runs" / "raw" / "seed0" / "eval.json").read_text())
     assert stored["exec_steps"] == 1
     # the probe's per-token weights: a masked wrist gets exactly nothing, the rest sums to 1
     ck = acvla.load_checkpoint(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt")
