@@ -2194,7 +2194,12 @@ def cmd_train(args) -> int:
           f"--eval-episodes {args.eval_episodes}", "must be >= 0")
     t0 = time.time()
     ckpt = train(cfg, make_decomposer(args), resume=args.resume)
-    if int(os.environ.get("RANK", "0")) != 0 or args.eval_episodes == 0:
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
+    log = [json.loads(line) for line in (ckpt.parent / "train_log.jsonl").read_text().splitlines()]
+    picks = [log[round(i * (len(log) - 1) / 4)] for i in range(5)]      # the curve in 5 numbers
+    print("loss by step: " + ", ".join(f"{r['step']}: {r['loss']:.3f}" for r in picks))
+    if args.eval_episodes == 0:
         return 0
     episodes = args.eval_episodes or (2 if cfg.tiny else 10)
     print(f"evaluating {ckpt} ({episodes} episodes per task) ...")

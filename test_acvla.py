@@ -1235,7 +1235,7 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
                         "--eval-episodes", "1"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| Model | Spatial | Goal | Object | Long | Spatial-OOD | Goal-OOD | AVG |" in r.stdout
-    assert "ETA" in r.stdout and (out / "eval.json").exists()
+    assert "ETA" in r.stdout and (out / "eval.json").exists() and "loss by step: 2: " in r.stdout
     r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(out / "checkpoint.pt"),
                         "--suites", "goal_ood", "--episodes", "1", "--views", "no_wrist"],
                        capture_output=True, text=True, timeout=300)
