@@ -1813,8 +1813,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     pcfg = cfg.policy_config(len(tokenizer), max(24, instr_tokens.shape[1]))
     set_seed(cfg.seed)
     model = VLAPolicy(pcfg).to(device)
-    ema = [p.detach().clone() for p in model.parameters()] if cfg.ema else None
     params = list(model.parameters())
+    ema = [p.detach().clone() for p in params] if cfg.ema else None
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     # -- resume: weights, optimiser, EMA and step; the batches and noise follow from the step --
     start = 0

@@ -48,8 +48,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platf
     os.environ["MUJOCO_GL"] = "egl"  # headless default; set MUJOCO_GL yourself to override
 # Mesa's software rasteriser renders a 64 px image faster in the calling thread than with worker
 # threads (1.3x per env step here), and pixel for pixel the same
-if not os.environ.get("LP_NUM_THREADS_UNSET"):                # bench --compare's reference
-    os.environ.setdefault("LP_NUM_THREADS", "0")
+os.environ.setdefault("LP_NUM_THREADS", "0")
 THREADED_GL = os.environ.get("MUJOCO_GL") in ("egl", "osmesa")   # contexts usable in any thread
 import mujoco  # noqa: E402  (after MUJOCO_GL is chosen)
 import numpy as np  # noqa: E402
@@ -1042,11 +1041,10 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
     result = {"image_size": image_size, "tasks": {}}
     for rep in range(3 if compare else 1):
         if compare:
-            env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
             code = f"import sim_tasks; print(sim_tasks.env_steps_per_s('{task}', {image_size}))"
+            env = {**os.environ, "LP_NUM_THREADS": str(os.cpu_count())}   # Mesa's own default
             out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                                 env={**env, "LP_NUM_THREADS_UNSET": "1"},
-                                 cwd=Path(__file__).parent)
+                                 env=env, cwd=Path(__file__).parent)
             if out.returncode:
                 raise RuntimeError(f"the reference run failed: {out.stderr.strip()[-300:]}")
             result["reference_steps_per_s"] = float(out.stdout.split()[-1])
