@@ -90,26 +90,20 @@ class AlignConfig:
     """H of eq. 2 in steps: chunks must fit inside the expert's 6-8 step pauses (README)"""
     eps: float | None = None
     """displacement threshold epsilon in m/step; default: fit by two-means on log D"""
-    d_floor: float = 1e-4
-    """m/step floor on D before the log of the eps fit, so still chunks stay finite"""
     gripper: str = "command"
     """g of eq. 2: 'command' (closed iff actions[:, 6] > 0) or 'opening' (finger opening)"""
     opening_threshold: float = 0.06
     """m; an opening below this reads as closed (fully open is 0.07, objects are narrower)"""
     min_run: int = 3
     """gripper runs shorter than this many steps are flicker and are debounced away"""
-    use_rpy: bool = False
-    """include wrapped rpy in the displacement (mixes m and rad); default xyz only"""
 
     def __post_init__(self):
         check(self.disp_horizon >= 2, f"--disp-horizon {self.disp_horizon}", "use 4-8 steps")
         check(self.eps is None or 0 < self.eps < math.inf, f"--eps {self.eps}", "must be > 0")
-        check(self.d_floor > 0, f"--d-floor {self.d_floor}", "must be > 0 (try 1e-4)")
         check(self.gripper in ("command", "opening"), f"--gripper {self.gripper}",
               "use command or opening")
-        check(self.opening_threshold > 0, f"--opening-threshold {self.opening_threshold}",
-              "must be > 0 m")
-        check(self.min_run >= 1, f"--min-run {self.min_run}", "use 1 to switch debouncing off")
+        check(self.opening_threshold > 0 and self.min_run >= 1, f"--opening-threshold "
+              f"{self.opening_threshold} --min-run {self.min_run}", "must be > 0 and >= 1")
 
 
 @dataclass
@@ -123,18 +117,13 @@ class LLMConfig:
     api_key: str = ""
     """bearer token; empty for local servers"""
     timeout_s: float = 30.0
-    """seconds per HTTP attempt"""
-    retries: int = 2
-    """extra attempts after a timeout, a connection error, HTTP 408/429 or 5xx"""
-    backoff_s: float = 1.0
-    """seconds slept before retry k (k = 0, 1, ...): backoff_s * 2**k"""
+    """seconds per request"""
 
     def __post_init__(self):
         check(re.match(r"^https?://", self.url) is not None, f"--llm-url {self.url!r}",
               "give an http(s) base URL such as http://127.0.0.1:8000/v1")
         check(bool(self.model), "--llm-model", "name the served model")
         check(self.timeout_s > 0, f"--llm-timeout {self.timeout_s}", "must be > 0 seconds")
-        check(self.retries >= 0 and self.backoff_s >= 0, "LLM retries and backoff", ">= 0")
 
 
 @dataclass
@@ -169,7 +158,7 @@ class PolicyConfig:
         self.cnn_strides = tuple(self.cnn_strides)
         check(32 <= self.image_size <= 96, f"--image-size {self.image_size}",
               "use 32..96 px (or change cnn_strides)")
-        check(self.proprio in ("gripper", "full"), f"proprio {self.proprio!r}", "gripper or full")
+        check(self.proprio in ("gripper", "full"), f"--proprio {self.proprio}", "gripper or full")
 
     @property
     def image_tokens(self) -> int:
@@ -183,9 +172,6 @@ class PolicyConfig:
                      heads=2, trunk_depth=1, head_width=64, head_heads=2, head_depth=1,
                      mlp_ratio=2)
         return cls(**{**small, **overrides})
-
-
-PROPRIO = ("gripper", "full")
 
 
 @dataclass
@@ -252,14 +238,13 @@ class TrainConfig:
               f"between 1 and the horizon {self.horizon}")
         check(0 < self.mask_prob <= 1, f"--mask-prob {self.mask_prob}",
               "a probability in (0, 1]; --no-mask switches masking off")
-        check(self.proprio in PROPRIO, f"--proprio {self.proprio}", "use gripper or full")
-        check(32 <= self.image_size <= 96, f"--image-size {self.image_size}", "use 32..96 px")
         check(self.image_shift >= 0 and self.state_noise >= 0 and self.lr > 0,
               f"--image-shift {self.image_shift} --state-noise {self.state_noise} --lr {self.lr}",
               "shift and noise must be >= 0, the learning rate > 0")
         check(0 <= self.ema < 1, f"--ema {self.ema}", "a decay in [0, 1), e.g. 0.999; 0 = off")
         if isinstance(self.align, dict):               # as stored in a checkpoint
             self.align = AlignConfig(**self.align)
+        self.policy_config(64, 24)                     # --image-size and --proprio checks
 
     def policy_config(self, vocab_size: int, max_text_len: int) -> PolicyConfig:
         make = PolicyConfig.tiny if self.tiny else PolicyConfig
@@ -269,13 +254,6 @@ class TrainConfig:
 
 TINY = dict(demos="data/demos_tiny", demos_per_task=6, image_size=32, steps=600, warmup=50,
             ema=0.99, horizon=4, out="runs/tiny", log_every=50, ckpt_every=300, tiny=True)
-
-
-def tiny_train_config(**overrides) -> TrainConfig:
-    """`train --tiny`: every size at once, so the whole recipe runs in about a minute."""
-    return TrainConfig(**{**TINY, **overrides})
-
-
 # ==============================================================================================
 # Decomposer (sec. 3.2.1): instruction -> ordered sub-task instructions
 # ==============================================================================================
@@ -543,32 +521,27 @@ class LLMError(Exception):
 
 
 def chat_completion(cfg: LLMConfig, messages: list[dict]) -> str:
-    """POST to {url}/chat/completions (urllib only) -> choices[0].message.content. Retries after
-    a timeout, a refused connection or HTTP 408/429/5xx; raises LLMError naming the cause."""
+    """POST to {url}/chat/completions (urllib only) -> choices[0].message.content, or LLMError
+    naming the cause. One attempt: the caller falls back to the rules (LLMDecomposer)."""
     url = cfg.url.rstrip("/").removesuffix("/chat/completions") + "/chat/completions"
     body = json.dumps({"model": cfg.model, "messages": messages, "temperature": 0.0,
                        "max_tokens": 256}).encode()
     headers = {"Content-Type": "application/json"}
     if cfg.api_key:
         headers["Authorization"] = f"Bearer {cfg.api_key}"
-    for attempt in range(cfg.retries + 1):
-        time.sleep(cfg.backoff_s * 2 ** (attempt - 1) if attempt else 0)
-        try:
-            req = urllib.request.Request(url, data=body, headers=headers, method="POST")
-            with urllib.request.urlopen(req, timeout=cfg.timeout_s) as resp:
-                return json.loads(resp.read().decode("utf-8", "replace"))["choices"][0][
-                    "message"]["content"]
-        except urllib.error.HTTPError as e:
-            cause = f"HTTP {e.code} from {url}"
-            if e.code not in (408, 429) and e.code < 500:
-                raise LLMError(cause) from None
-        except (KeyError, IndexError, TypeError, json.JSONDecodeError):
-            raise LLMError(f"{url}: the reply has no choices[0].message.content") from None
-        except (urllib.error.URLError, OSError, http.client.HTTPException) as e:  # refused..
-            reason = getattr(e, "reason", e)
-            cause = (f"no reply from {url} within {cfg.timeout_s:g} s"
-                     if isinstance(reason, TimeoutError) else f"cannot reach {url} ({reason})")
-    raise LLMError(f"{cause}, after {cfg.retries + 1} attempts")
+    try:
+        req = urllib.request.Request(url, data=body, headers=headers, method="POST")
+        with urllib.request.urlopen(req, timeout=cfg.timeout_s) as resp:
+            reply = json.loads(resp.read().decode("utf-8", "replace"))
+        return reply["choices"][0]["message"]["content"]
+    except urllib.error.HTTPError as e:
+        raise LLMError(f"HTTP {e.code} from {url}") from None
+    except (KeyError, IndexError, TypeError, json.JSONDecodeError):
+        raise LLMError(f"{url}: the reply has no choices[0].message.content") from None
+    except (OSError, http.client.HTTPException) as e:  # refused, unreachable, timed out
+        reason = getattr(e, "reason", e)
+        raise LLMError(f"no reply from {url} within {cfg.timeout_s:g} s" if isinstance(
+            reason, TimeoutError) else f"cannot reach {url} ({reason})") from None
 
 
 class LLMDecomposer:
@@ -595,22 +568,19 @@ class LLMDecomposer:
 
 class CachedDecomposer:
     """Decomposes each instruction once, the answers kept in a JSON file for reruns:
-    {"format": 1, "decomposer": name, "entries": {instruction: [sub-task, ...]}}. A cache of
-    another decomposer is refused; an LLM's fallback answers are not kept (asked again)."""
+    {"decomposer": name, "entries": {instruction: [sub-task, ...]}}. A cache written by another
+    decomposer is refused; an LLM's fallback answers are not kept (asked again next time)."""
 
     def __init__(self, inner: Decomposer, path: str | Path):
         self.inner, self.path = inner, Path(path)
         self.name = getattr(inner, "name", type(inner).__name__)
-        self.entries: dict[str, list[str]] = {}
-        if self.path.exists():
-            try:
-                data = json.loads(self.path.read_text())
-                owner, self.entries = data["decomposer"], dict(data["entries"])
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-                raise ValueError(f"{self.path}: not a decomposition cache ({e}); delete it to "
-                                 f"start a new one") from None
-            check(owner == self.name, f"{self.path}", f"written by decomposer {owner!r}, not "
-                  f"{self.name!r}; delete it or pass another --cache path")
+        try:
+            data = json.loads(self.path.read_text()) if self.path.exists() else {}
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{self.path}: not a decomposition cache ({e})") from None
+        check(data.get("decomposer", self.name) == self.name, f"{self.path}", f"written by "
+              f"decomposer {data.get('decomposer')!r}, not {self.name!r}; use another --cache")
+        self.entries: dict[str, list[str]] = data.get("entries", {})
 
     def decompose(self, instruction: str) -> list[str]:
         key = check_instruction(instruction)
@@ -619,7 +589,7 @@ class CachedDecomposer:
             if key in getattr(self.inner, "fallbacks", {}):
                 return subs
             self.entries[key] = subs
-            write_atomic(self.path, json.dumps({"format": 1, "decomposer": self.name,
+            write_atomic(self.path, json.dumps({"decomposer": self.name,
                                                 "entries": self.entries}, indent=1))
         return list(self.entries[key])
 
@@ -631,8 +601,8 @@ class CachedDecomposer:
 #     D(A_t)  = 1/H * sum_{i=1}^{H-1} || p_{t+i} - p_{t+i-1} ||_2       (chunk A_t = steps t..t+H-1)
 #     seg(t)  = [ g_t != g_{t-1}  or  D(A_t) < eps ]
 # Decisions this implementation makes where the paper is silent:
-#   * p is the xyz part of ee_pose by default: rpy jumps by 2 pi where it wraps around, and a
-#     norm over metres and radians together has no unit (AlignConfig.use_rpy to include rpy).
+#   * p is the xyz part of ee_pose: rpy jumps by 2 pi where it wraps around, and a norm over
+#     metres and radians together has no unit.
 #   * chunks running past the end see the last pose repeated (zero motion), as the datasets do.
 #   * g is binarised (command > 0, or opening < threshold) and debounced (AlignConfig.min_run).
 #   * adjacent boundary steps form one run; each run gives one cut, placed where the hand
@@ -694,14 +664,10 @@ def gripper_closed(demo: dict, cfg: AlignConfig) -> np.ndarray:
     return debounce(raw, cfg.min_run)
 
 
-def step_displacement(poses: np.ndarray, use_rpy: bool = False) -> np.ndarray:
-    """(T, 6) poses -> (T,) motion of each action, ||p_{t+1} - p_t||; 0 for the last step.
-    xyz only by default; with use_rpy, angle differences are wrapped to (-pi, pi] first."""
-    poses = np.asarray(poses, dtype=np.float64)
-    diff = np.diff(poses[:, :6] if use_rpy else poses[:, :3], axis=0)      # (T-1, 3 or 6)
-    if use_rpy:
-        diff[:, 3:] = (diff[:, 3:] + np.pi) % (2 * np.pi) - np.pi
-    return np.r_[np.linalg.norm(diff, axis=1), 0.0] if len(poses) else np.zeros(0)
+def step_displacement(poses: np.ndarray) -> np.ndarray:
+    """(T, 6) poses -> (T,) motion of each action, ||xyz_{t+1} - xyz_t||; 0 for the last step."""
+    xyz = np.asarray(poses, dtype=np.float64)[:, :3]
+    return np.r_[np.linalg.norm(np.diff(xyz, axis=0), axis=1), 0.0] if len(xyz) else np.zeros(0)
 
 
 def chunk_displacement(speed: np.ndarray, horizon: int) -> np.ndarray:
@@ -922,7 +888,7 @@ def align_demo(demo: dict, subtasks: list[str] | None, eps: float, cfg: AlignCon
         return Alignment(list(subtasks or []), empty.astype(bool), empty, empty, [], [], None,
                          problem)
     closed = gripper_closed(demo, cfg)                                     # (T,) bool
-    speed = step_displacement(demo["ee_pose"], cfg.use_rpy)                # (T,)
+    speed = step_displacement(demo["ee_pose"])                           # (T,)
     disp = chunk_displacement(speed, cfg.disp_horizon)                     # (T,) D(A_t)
     cuts = find_cuts(closed, speed, disp, eps, cfg.disp_horizon)
     segments, reason = align_subtasks(subtasks, cuts, len(closed))
@@ -953,9 +919,9 @@ def align_demos(demos: list[dict], subtasks: list[list[str] | None],
     if cfg.eps is not None:
         fit = EpsFit(cfg.eps, "given")
     else:
-        disps = [chunk_displacement(step_displacement(d["ee_pose"], cfg.use_rpy), cfg.disp_horizon)
+        disps = [chunk_displacement(step_displacement(d["ee_pose"]), cfg.disp_horizon)
                  for d in demos if not demo_problem(d, cfg.disp_horizon)]
-        fit = fit_eps([x[:len(x) - cfg.disp_horizon + 1] for x in disps], cfg.d_floor)  # full
+        fit = fit_eps([x[:len(x) - cfg.disp_horizon + 1] for x in disps])  # full chunks only
     return [align_demo(d, s, fit.eps, cfg) for d, s in zip(demos, subtasks)], fit
 
 
@@ -2580,54 +2546,43 @@ def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20, plain: bool
 
 
 def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> dict[str, float]:
-    """Where a training step of train() goes, ms per step (medians): collate and model_inputs on
-    a synthetic dataset of the default's size, each part of the forward pass (timed by module
-    hooks), backward, gradient clipping, optimiser, EMA."""
+    """Where a step of train() goes, ms per step (means after 3 warm-up steps): collate and
+    model_inputs on a synthetic dataset of the default's size, each part of the forward pass
+    (module hooks), backward, gradient clipping, optimiser, EMA."""
     rng, S, M = np.random.default_rng(0), cfg.image_size, 22000
-    rows = np.zeros((M, 5), np.int64)
-    rows[:, SAMPLE_STEP], rows[:, SAMPLE_END] = np.arange(M), M
-    ds = DemoDataset(third=rng.integers(0, 256, (M, S, S, 3), np.uint8),
-                     wrist=rng.integers(0, 256, (M, S, S, 3), np.uint8),
-                     state=np.zeros((M, 7), np.float32), actions=np.zeros((M, 7), np.float32),
-                     mask=np.zeros(M, bool), episodes=np.array([[0, M]]), samples=rows,
-                     instructions=["put the red cube in the bowl"], horizon=cfg.horizon,
-                     stats=compute_norm_stats(np.zeros((2, 7)), np.zeros((2, 7))),
-                     dropped=[], left_out=[])
-    tokens = torch.randint(2, cfg.vocab_size, (batch, 8))
-    model = VLAPolicy(cfg)
+    samples = np.zeros((M, 5), np.int64)
+    samples[:, SAMPLE_STEP], samples[:, SAMPLE_END] = np.arange(M), M
+    images = rng.integers(0, 256, (M, S, S, 3), np.uint8)
+    ds = DemoDataset(images, images.copy(), np.zeros((M, 7), np.float32),
+                     np.zeros((M, 7), np.float32), np.zeros(M, bool), np.array([[0, M]]), samples,
+                     ["put the red cube in the bowl"], compute_norm_stats(np.zeros((2, 7)),
+                     np.zeros((2, 7))), cfg.horizon, [], [])
+    model, g = VLAPolicy(cfg), torch.Generator().manual_seed(0)
     params = list(model.parameters())
     opt = torch.optim.AdamW(params, lr=1e-4, fused=True)
     ema = [p.detach().clone() for p in params]
-    g = torch.Generator().manual_seed(0)
-    parts = {"third CNN": [model.cam_third], "wrist CNN": [model.cam_wrist],
-             "text + FiLM reader": [model.text, model.film_reader],
-             "trunk": list(model.trunk), "DiT head": list(model.head)}
-    times: dict[str, list[float]] = {name: [] for name in parts}
-    started: dict[str, float] = {}
+    total: dict[str, float] = {}
 
-    def clock(name):                   # forward hooks adding a module's time to times[name][-1]
-        def start(*_):
-            started[name] = time.perf_counter()
-
-        def stop(*_):
-            times[name][-1] += time.perf_counter() - started[name]
-        return start, stop
-
-    for name, modules in parts.items():
-        start, stop = clock(name)
-        for m in modules:
-            m.register_forward_pre_hook(start)
-            m.register_forward_hook(stop)
+    def add(name, seconds):
+        total[name] = total.get(name, 0.0) + seconds
 
     def timed(name, fn):
         t0 = time.perf_counter()
         out = fn()
-        times.setdefault(name, []).append(time.perf_counter() - t0)
+        add(name, time.perf_counter() - t0)
         return out
 
-    for _ in range(3 + iters):         # the first 3 warm up
-        for name in parts:
-            times[name].append(0.0)
+    parts = {"third CNN": [model.cam_third], "wrist CNN": [model.cam_wrist],
+             "text + FiLM reader": [model.text, model.film_reader],
+             "trunk": list(model.trunk), "DiT head": list(model.head)}
+    for name, modules in parts.items():
+        for m in modules:            # a module's forward time, from its pre-hook to its hook
+            m.register_forward_pre_hook(lambda mod, _: setattr(mod, "t0", time.perf_counter()))
+            m.register_forward_hook(lambda mod, *_, n=name: add(n, time.perf_counter() - mod.t0))
+    tokens = torch.randint(2, cfg.vocab_size, (batch, 8))
+    for i in range(3 + iters):
+        if i == 3:
+            total.clear()            # the first 3 steps warm up
         b = timed("collate", lambda: collate(ds, rng.integers(0, M, batch)))
         x = timed("model_inputs", lambda: model_inputs(b["third"], b["wrist"], b["state"], tokens,
                                                        ds.stats, "cpu", 0.2, g))
@@ -2639,36 +2594,25 @@ def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> d
         timed("optimiser", opt.step)
         with torch.no_grad():
             timed("EMA", lambda: update_ema(ema, params, 0.999))
-    return {k: 1e3 * float(np.median(v[3:])) for k, v in times.items()}
-
-
-class TimedPolicy:
-    """A BatchPolicy that passes every call on and adds up the seconds spent in act_batch."""
-
-    def __init__(self, policy: Policy):
-        self.policy, self.image_size, self.seconds = policy, policy.image_size, 0.0
-
-    def reset(self, episode_seeds) -> None:
-        self.policy.reset(episode_seeds)
-
-    def needs_images(self, episode: int) -> bool:
-        return self.policy.needs_images(episode)
-
-    def act_batch(self, obs, instructions, episodes) -> np.ndarray:
-        t0 = time.perf_counter()
-        actions = self.policy.act_batch(obs, instructions, episodes)
-        self.seconds += time.perf_counter() - t0
-        return actions
+    return {k: 1e3 * v / iters for k, v in total.items()}
 
 
 def profile_evaluation(policy: Policy, suites, episodes: int) -> dict[str, float]:
     """Where an evaluation goes, wall-clock seconds: the policy (act_batch) and the rest, the
     envs stepping in their threads plus the harness (sim_tasks.py bench splits an env step)."""
-    timed = TimedPolicy(policy)
+    spent, act_batch = [0.0], policy.act_batch
+
+    def timed_act_batch(*args):
+        t0 = time.perf_counter()
+        out = act_batch(*args)
+        spent[0] += time.perf_counter() - t0
+        return out
+
+    policy.act_batch = timed_act_batch
     t0 = time.perf_counter()
-    res = sim_tasks.evaluate(timed, suites, episodes, log=lambda *_: None)
+    res = sim_tasks.evaluate(policy, suites, episodes, log=lambda *_: None)
     total = time.perf_counter() - t0
-    return {"policy": timed.seconds, "envs and harness": total - timed.seconds, "total": total,
+    return {"policy": spent[0], "envs and harness": total - spent[0], "total": total,
             "episodes": sum(len(sim_tasks.TASKS[s]) * episodes for s in suites),
             "success": res["avg"]}
 
@@ -2712,7 +2656,7 @@ def cmd_swap(args) -> int:
 def cmd_bench(args) -> int:
     torch.set_num_threads(args.threads or torch.get_num_threads())
     vocab = len(Tokenizer.build([t.instruction for t in sim_tasks.all_tasks()]))
-    cfg = (tiny_train_config() if args.tiny else TrainConfig()).policy_config(vocab, 24)
+    cfg = TrainConfig(**(TINY if args.tiny else {})).policy_config(vocab, 24)
     print(f"{'tiny' if args.tiny else 'default'} model, {torch.get_num_threads()} threads, "
           f"{'alternating with the plain PyTorch step, ' if args.compare else ''}"
           f"{args.repeats} run(s):")

@@ -334,11 +334,9 @@ def test_data_displacement_is_eq2_by_hand():
     # H = 3: D(A_t) = (|p_{t+1}-p_t| + |p_{t+2}-p_{t+1}|) / 3, zero motion past the end
     np.testing.assert_allclose(acvla.chunk_displacement(speed, 3),
                                [0.03 / 3, 0.05 / 3, 0.03 / 3, 0.0, 0.0], atol=1e-12)
-    # rpy wrap-around: +3.13 -> -3.13 rad is a 0.0132 rad turn, not 6.27
     rot = np.zeros((2, 6))
-    rot[:, 3] = [3.13, -3.13]
-    assert acvla.step_displacement(rot, use_rpy=True)[0] == pytest.approx(2 * np.pi - 6.26)
-    assert acvla.step_displacement(rot)[0] == 0.0        # xyz only by default
+    rot[:, 3] = [3.13, -3.13]                             # an rpy wrap-around is no motion
+    assert acvla.step_displacement(rot)[0] == 0.0
 
 
 def test_data_aligner_cuts_at_exact_steps():
@@ -634,8 +632,7 @@ class _DataLLMServer:
 def test_data_llm_decomposer_against_a_real_http_server(tmp_path):
     server = _DataLLMServer()
     try:
-        cfg = acvla.LLMConfig(url=server.url, model="tiny-test", api_key="k", timeout_s=0.5,
-                              retries=1, backoff_s=0.01)
+        cfg = acvla.LLMConfig(url=server.url, model="tiny-test", api_key="k", timeout_s=0.5)
         llm = acvla.LLMDecomposer(cfg)
         cache = acvla.CachedDecomposer(llm, tmp_path / "subtasks.json")
         instr = "pick up the red cube and place it on the plate"
@@ -648,13 +645,13 @@ def test_data_llm_decomposer_against_a_real_http_server(tmp_path):
         assert again.decompose(instr) == expected and server.requests == 1   # from the file
         other = "put the red cube on the plate"
         for mode, calls, why in [("prose", 1, "not JSON"), ("malformed", 1, "not JSON"),
-                                 ("500", 2, "HTTP 500"), ("timeout", 2, "within 0.5 s")]:
+                                 ("500", 1, "HTTP 500"), ("timeout", 1, "within 0.5 s")]:
             server.mode, before = mode, server.requests
             t0 = time.monotonic()
             with pytest.warns(acvla.DecomposeWarning, match="using the rule-based"):
                 assert cache.decompose(other) == expected                    # rules fallback
             assert time.monotonic() - t0 < 3.0
-            assert server.requests - before == calls, mode                   # retried or not
+            assert server.requests - before == calls, mode                   # one attempt
             assert why in llm.fallbacks[other], (mode, llm.fallbacks[other])
             assert other not in cache.entries                                # not cached
         server.mode = "good"
@@ -665,8 +662,7 @@ def test_data_llm_decomposer_against_a_real_http_server(tmp_path):
     finally:
         server.close()
     with pytest.warns(acvla.DecomposeWarning, match="cannot reach"):       # server gone
-        dead = acvla.LLMDecomposer(acvla.LLMConfig(url=server.url, model="m", timeout_s=0.5,
-                                                   retries=0))
+        dead = acvla.LLMDecomposer(acvla.LLMConfig(url=server.url, model="m", timeout_s=0.5))
         assert dead.decompose("put the red cube on the plate")[0] == "pick up the red cube"
     with pytest.raises(ValueError, match="http"):
         acvla.LLMConfig(url="localhost:8000", model="m")
@@ -1105,8 +1101,9 @@ def _train_demos(tmp_path_factory):
 
 
 def _train_cfg(demos, out, **kw):
-    return acvla.tiny_train_config(demos=str(demos), out=str(out), demos_per_task=1, steps=6, warmup=2,
-                                   log_every=3, ckpt_every=100, **kw)
+    return acvla.TrainConfig(**{**acvla.TINY, **dict(demos=str(demos), out=str(out), demos_per_task=1,
+                                                     steps=6, warmup=2, log_every=3, ckpt_every=100),
+                                **kw})
 
 
 def test_train_resume_continues_exactly(_train_demos, tmp_path):
