@@ -51,6 +51,7 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -61,40 +62,36 @@ log = logging.getLogger("piper")
 # 1. Constants
 # =================================================================================================
 PIPER_BITRATE = 1_000_000  # bit/s, classic CAN, 11-bit IDs, DLC always 8
-ID_MODE = 0x151  # control mode, move mode, speed %, MIT flag, dwell, installation
+ID_ESTOP, ID_MODE, ID_GRIPPER, ID_ENABLE = 0x150, 0x151, 0x159, 0x471  # host -> arm
 ID_END_POSE = (0x152, 0x153, 0x154)  # flange target X,Y / Z,RX / RY,RZ
-ID_JOINTS = (0x155, 0x156, 0x157)  # joint target J1,J2 / J3,J4 / J5,J6
-ID_GRIPPER = 0x159  # gripper width, effort, enable code
-ID_ENABLE = 0x471  # motor enable / disable
-ID_ARM_STATUS, ID_GRIPPER_FB = 0x2A1, 0x2A8
-ID_END_POSE_FB = (0x2A2, 0x2A3, 0x2A4)  # same layout as 0x152-0x154
-ID_JOINTS_FB = (0x2A5, 0x2A6, 0x2A7)  # same layout as 0x155-0x157
-ID_MOTOR_LOW_SPEED = tuple(range(0x261, 0x267))  # motor n = ID - 0x260
+ID_ARM_STATUS, ID_GRIPPER_FB = 0x2A1, 0x2A8  # arm -> host
+ID_END_POSE_FB = (0x2A2, 0x2A3, 0x2A4)  # measured flange pose, the layout of 0x152-0x154
+ID_JOINTS_FB = (0x2A5, 0x2A6, 0x2A7)  # measured J1,J2 / J3,J4 / J5,J6
+ID_DRIVERS = tuple(range(0x261, 0x267))  # low-speed driver info of motor n = ID - 0x260
 # Only a commander sends these: hearing one means a teach-input arm or another program.
 COMMAND_IDS = frozenset(range(0x150, 0x160)) | {0x191, 0x470, ID_ENABLE}
-SHIFTED_FEEDBACK_IDS = frozenset(range(0x2B1, 0x2B9)) | frozenset(range(0x2C1, 0x2C9))  # by 0x470
 # The frames of each kind of feedback: a kind is as old as its oldest frame.
 FEEDBACK_IDS = {"status": (ID_ARM_STATUS,), "ee_pose": ID_END_POSE_FB, "joints": ID_JOINTS_FB,
-                "drivers": ID_MOTOR_LOW_SPEED}
+                "drivers": ID_DRIVERS}
 
 CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06  # 0x151 B0 / 0x2A1 B0
-MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02  # 0x151 B1 / 0x2A1 B2
+MOVE_P = 0x00  # 0x151 B1 / 0x2A1 B2: point to point to an end pose, the only move mode used here
 ARM_NORMAL, ARM_ESTOP = 0x00, 0x01  # 0x2A1 B1
 CTRL_MODE_NAMES = ("standby", "CAN command control", "teach", "Ethernet", "Wi-Fi", "remote",
                    "linkage teach-input (master arm)", "offline trajectory")
 ARM_STATUS_NAMES = ("normal", "emergency stop", "no IK solution", "singularity",
                     "target beyond limit", "joint communication error", "joint brake not released",
                     "collision", "drag-teach over-speed", "joint status error", "other error")
-ENABLED_BIT = 1 << 6  # 0x2A8 B6 and 0x261-0x266 B5: driver enabled
+ENABLED_BIT = 1 << 6  # 0x261-0x266 B5: the driver is enabled
 
 M_TO_WIRE, RAD_TO_WIRE, NM_TO_WIRE = 1e6, 180_000.0 / math.pi, 1000.0  # 0.001 mm, deg, N*m
 POSE_SCALES = (M_TO_WIRE,) * 3 + (RAD_TO_WIRE,) * 3  # x y z rx ry rz
 # Largest |wire value| accepted; the SDK drops feedback beyond these as "abnormal data".
 POSE_LIMITS = (1_000_000,) * 3 + (361_000,) * 3  # 1 m, 361 deg
 WIRE_MAX_JOINT, WIRE_MAX_GRIPPER, WIRE_MAX_EFFORT = 360_000, 150_000, 5_000  # 1 turn, 150 mm, 5 N*m
-
 JOINT_LIMITS_RAD = ((-2.6179, 2.6179), (0.0, 3.14), (-2.967, 0.0),
                     (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6, SDK table
+
 GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's range is the same
 TOOL_M = 0.145  # flange -> fingertip point along the flange z axis (the SDK demo's gripper)
 WRIST_TO_FLANGE_M = 0.091  # J5/J6 wrist centre -> flange (SDK DH d6): what the keep-out limits
@@ -139,7 +136,7 @@ def to_wire(value: float, scale: float, limit: int, what: str, low: int | None =
 
 
 def _pair_frames(ids, values, scales, limits, names: str) -> list[Frame]:
-    """Six SI values -> three frames of two int32 each (poses, joints; command and feedback)."""
+    """Six SI values -> three frames of two big-endian int32 each (end poses, joints)."""
     v = np.asarray(values, dtype=float).reshape(-1)
     if v.shape != (6,):
         raise PiperError(f"{names} needs 6 values, got {v.size}")
@@ -147,63 +144,52 @@ def _pair_frames(ids, values, scales, limits, names: str) -> list[Frame]:
     return [Frame(ids[i], struct.pack(">ii", *raw[2 * i:2 * i + 2])) for i in range(3)]
 
 
-def encode_mode(move_mode: int, speed_pct: float) -> Frame:
-    """0x151: CAN command control in MOVE_P / MOVE_J / MOVE_L at speed_pct (0..100 %); B3 0x00
-    position-velocity (0xAD would be MIT), B4 dwell 0, B5 installation 0 (as the SDK).
+def encode_mode(speed_pct: float) -> Frame:
+    """0x151: CAN command control, MOVE P, at speed_pct (0..100 %); B3 0x00 position-velocity
+    (0xAD would be MIT), B4 dwell 0, B5 installation 0, as the SDK sends it.
 
-    >>> str(encode_mode(MOVE_P, 50))
+    >>> str(encode_mode(50))
     '151#0100320000000000'
     """
-    if move_mode not in (MOVE_P, MOVE_J, MOVE_L):
-        raise PiperError(f"move_mode {move_mode!r} is not MOVE_P (0), MOVE_J (1) or MOVE_L (2)")
     speed = to_wire(speed_pct, 1.0, 100, "speed_pct", low=0)
-    return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, 0, 0, 0, 0, 0]))
+    return Frame(ID_MODE, bytes([CTRL_CAN, MOVE_P, speed, 0, 0, 0, 0, 0]))
 
 
 def encode_end_pose(pose, ids=ID_END_POSE) -> list[Frame]:
-    """0x152-0x154: flange target (x y z m, rx ry rz rad) for MOVE P / L, all three, in order;
-    ids=ID_END_POSE_FB gives the feedback 0x2A2-0x2A4, which has the same layout."""
+    """0x152-0x154: flange target (x y z m, rx ry rz rad), all three, in order; the simulated arm
+    answers with ids=ID_END_POSE_FB (0x2A2-0x2A4), which has the same layout."""
     return _pair_frames(ids, pose, POSE_SCALES, POSE_LIMITS, "x y z rx ry rz")
 
 
-def encode_joints(q, ids=ID_JOINTS) -> list[Frame]:
-    """0x155-0x157: joint target J1..J6 (rad) for MOVE J (ID_JOINTS_FB: feedback 0x2A5-0x2A7)."""
-    return _pair_frames(ids, q, (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6, "J1 J2 J3 J4 J5 J6")
+def encode_joints(q) -> list[Frame]:
+    """0x2A5-0x2A7: joint feedback J1..J6 (rad), as the simulated arm reports it."""
+    scales, limits = (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6
+    return _pair_frames(ID_JOINTS_FB, q, scales, limits, "J1 J2 J3 J4 J5 J6")
 
 
-def encode_gripper(width_m: float, effort_nm: float, enable=True, clear_error=False) -> Frame:
-    """0x159: opening (m, 0 closed), effort limit (N*m); B6 bit 0 enable, bit 1 clear error (the
-    SDK's English table says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
+def encode_gripper(width_m: float, effort_nm: float) -> Frame:
+    """0x159: opening (m, 0 closed), effort limit (N*m), B6 0x01 enable (the SDK's English table
+    says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
 
     >>> str(encode_gripper(0.050, 1.0))
     '159#0000C35003E80100'
     """
     width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m", low=0)
     effort = to_wire(effort_nm, NM_TO_WIRE, WIRE_MAX_EFFORT, "gripper effort_nm", low=0)
-    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, enable + 2 * clear_error, 0))
+    return Frame(ID_GRIPPER, struct.pack(">iHBB", width, effort, 0x01, 0))
 
 
-def encode_enable(on: bool) -> Frame:
-    """0x471 07 02 enable / 07 01 disable all motors (7 = all). Disabling drops the arm."""
-    return Frame(ID_ENABLE, bytes([0x07, 0x02 if on else 0x01, 0, 0, 0, 0, 0, 0]))
+def encode_enable() -> Frame:
+    """0x471 07 02: enable all motors (7 = all). Never sent here: 07 01, which drops the arm."""
+    return Frame(ID_ENABLE, bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0]))
 
 
 def encode_estop() -> Frame:
     """0x150 01, quick stop: the motors stop holding and the arm SINKS slowly under damping."""
-    return Frame(0x150, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
+    return Frame(ID_ESTOP, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
 
 
-def encode_reset() -> Frame:
-    """0x150 02, the SDK's "resume": clears errors and removes motor power: THE ARM DROPS."""
-    return Frame(0x150, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))
-
-
-def encode_master_slave(motion_output: bool = True) -> Frame:
-    """0x470 FC (motion-output, normal) or FA (teach-input, ignores commands), no ID offsets."""
-    return Frame(0x470, bytes([0xFC if motion_output else 0xFA, 0, 0, 0, 0, 0, 0, 0]))
-
-
-# --- arm -> host: the feedback types, decode(), and the encoders the simulated arm answers with
+# --- arm -> host: the feedback types and decode()
 def _name(names, code: int) -> str:
     return names[code] if code < len(names) else f"code 0x{code:02X}"
 
@@ -250,26 +236,6 @@ class MotorLowSpeed(NamedTuple):
     bus_current_a: float
 
 
-def encode_arm_status(s: ArmStatus) -> Frame:
-    return Frame(ID_ARM_STATUS, struct.pack(">6BH", *s))
-
-
-def encode_gripper_feedback(width_m: float, effort_nm: float, status_bits: int) -> Frame:
-    """0x2A8: opening i32 (0.001 mm), effort i16 (0.001 N*m), status u8, one reserved byte."""
-    width = to_wire(width_m, M_TO_WIRE, WIRE_MAX_GRIPPER, "gripper width_m")
-    effort = to_wire(effort_nm, NM_TO_WIRE, 32767, "gripper effort_nm")
-    return Frame(ID_GRIPPER_FB, struct.pack(">ihBx", width, effort, status_bits))
-
-
-def encode_motor_low_speed(motor, bus_voltage_v, driver_temp_c, motor_temp_c, status_bits,
-                           bus_current_a) -> Frame:
-    """0x260 + motor: volts u16 (0.1 V), temps i16 / i8 (C), status u8, current u16 (mA)."""
-    return Frame(0x260 + motor, struct.pack(
-        ">HhbBH", to_wire(bus_voltage_v, 10.0, 65535, "volts", 0),
-        to_wire(driver_temp_c, 1.0, 32767, "driver temp"), to_wire(motor_temp_c, 1.0, 127, "temp"),
-        status_bits, to_wire(bus_current_a, 1000.0, 65535, "amps", 0)))
-
-
 def decode(frame: Frame):
     """A feedback frame -> ArmStatus / Part / GripperFeedback / MotorLowSpeed in SI units; None
     for an ID not read here; PiperError for a short frame or one the SDK would drop as abnormal.
@@ -279,28 +245,27 @@ def decode(frame: Frame):
     """
     cid, data = frame.can_id, bytes(frame.data)
     pose, joints = cid in ID_END_POSE_FB, cid in ID_JOINTS_FB
-    if not (pose or joints or cid in (ID_ARM_STATUS, ID_GRIPPER_FB, *ID_MOTOR_LOW_SPEED)):
+    if not (pose or joints or cid in (ID_ARM_STATUS, ID_GRIPPER_FB, *ID_DRIVERS)):
         return None
     if len(data) != 8:
         raise PiperError(f"0x{cid:03X}: expected 8 data bytes, got {len(data)}")
     if cid == ID_ARM_STATUS:
         return ArmStatus(*struct.unpack(">6BH", data))
-    if pose or joints:
-        first = 2 * (ID_END_POSE_FB if pose else ID_JOINTS_FB).index(cid)
-        scales = POSE_SCALES[first:first + 2] if pose else (RAD_TO_WIRE,) * 2
-        limits = POSE_LIMITS[first:first + 2] if pose else (WIRE_MAX_JOINT,) * 2
-        raw = struct.unpack(">ii", data)
-        if any(abs(r) > lim for r, lim in zip(raw, limits)):
-            raise PiperError(f"0x{cid:03X}: raw values {raw} are beyond the plausible {limits}")
-        values = (raw[0] / scales[0], raw[1] / scales[1])
-        return Part("ee_pose" if pose else "joints", first, values)
     if cid == ID_GRIPPER_FB:
         width, effort, bits = struct.unpack(">ihBx", data)
         if width > WIRE_MAX_GRIPPER:  # the SDK filters only the top end; slightly negative is real
             raise PiperError(f"0x2A8: gripper width raw value {width} is beyond {WIRE_MAX_GRIPPER}")
         return GripperFeedback(width / M_TO_WIRE, effort / NM_TO_WIRE, bits)
-    volts, t_drv, t_mot, bits, amps = struct.unpack(">HhbBH", data)
-    return MotorLowSpeed(cid - 0x260, volts / 10.0, float(t_drv), float(t_mot), bits, amps / 1000.0)
+    if cid in ID_DRIVERS:  # volts u16 (0.1 V), temps i16 / i8 (C), status u8, current u16 (mA)
+        volts, t_drv, t_mot, bits, amps = struct.unpack(">HhbBH", data)
+        return MotorLowSpeed(cid - 0x260, volts / 10, float(t_drv), float(t_mot), bits, amps / 1000)
+    first = 2 * (ID_END_POSE_FB if pose else ID_JOINTS_FB).index(cid)
+    scales = POSE_SCALES[first:first + 2] if pose else (RAD_TO_WIRE,) * 2
+    limits = POSE_LIMITS[first:first + 2] if pose else (WIRE_MAX_JOINT,) * 2
+    raw = struct.unpack(">ii", data)
+    if any(abs(r) > lim for r, lim in zip(raw, limits)):
+        raise PiperError(f"0x{cid:03X}: raw values {raw} are beyond the plausible {limits}")
+    return Part("ee_pose" if pose else "joints", first, (raw[0] / scales[0], raw[1] / scales[1]))
 
 
 # =================================================================================================
@@ -318,7 +283,6 @@ def _wall_to_monotonic(t_wall: float) -> float:
 # --- SocketCAN (Linux kernel CAN, standard library only)
 _CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: u32 can_id, u8 dlc, 3 pad, 8 data bytes
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
-CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
 ARPHRD_CAN, SIOCGSTAMP = 280, 0x8906  # /sys/class/net/<if>/type of CAN; ioctl: kernel rx time
 
 
@@ -331,22 +295,20 @@ def unpack_socketcan(raw: bytes) -> Frame | None:
     can_id, dlc, data = _CAN_FRAME.unpack(raw[:_CAN_FRAME.size])
     if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG):
         return None
-    return Frame(can_id & (CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK), data[:dlc])
+    return Frame(can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF), data[:dlc])
 
 
 def check_can_interface(channel: str, sysfs_net: str = "/sys/class/net") -> None:
-    """PiperError with the fixing command unless `channel` is a CAN interface that is up (check
-    the bitrate yourself: `ip -details link show can0` must say 1000000; else no frames come)."""
-    path = os.path.join(sysfs_net, channel)
-    up_cmd = f"sudo ip link set {channel} up type can bitrate {PIPER_BITRATE}"
-    if not os.path.isdir(path):
-        raise PiperError(f"no network interface {channel!r}: plug in the USB-CAN adapter, "
-                         f"then `{up_cmd}`")
-    with open(os.path.join(path, "type")) as f_type, open(os.path.join(path, "flags")) as f_flags:
-        if int(f_type.read()) != ARPHRD_CAN:
-            raise PiperError(f"{channel!r} is not a CAN interface (see `ip link show {channel}`)")
-        if not int(f_flags.read(), 16) & 0x1:  # IFF_UP
-            raise PiperError(f"CAN interface {channel!r} is down: `{up_cmd}`")
+    """PiperError with the fixing command unless `channel` is a CAN interface that is up (its
+    bitrate is yours to check: `ip -details link show can0` must say 1000000)."""
+    path = Path(sysfs_net, channel)
+    up = f"`sudo ip link set {channel} up type can bitrate {PIPER_BITRATE}`"
+    if not path.is_dir():
+        raise PiperError(f"no network interface {channel!r}: plug in the adapter, then {up}")
+    if int((path / "type").read_text()) != ARPHRD_CAN:
+        raise PiperError(f"{channel!r} is not a CAN interface (see `ip link show {channel}`)")
+    if not int((path / "flags").read_text(), 16) & 0x1:  # IFF_UP
+        raise PiperError(f"CAN interface {channel!r} is down: {up}")
 
 
 class SocketCANBus:
@@ -355,12 +317,8 @@ class SocketCANBus:
     def __init__(self, channel: str = "can0"):
         self.name = f"SocketCAN {channel}"
         check_can_interface(channel)
-        try:
-            self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-            self._sock.bind((channel,))
-        except (AttributeError, OSError) as e:
-            raise PiperError(f"cannot open SocketCAN {channel!r} ({e}); elsewhere than Linux use "
-                             "--slcan or --python-can") from e
+        self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        self._sock.bind((channel,))
 
     def send(self, frame: Frame) -> None:
         try:
@@ -372,32 +330,23 @@ class SocketCANBus:
             raise
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
+        import fcntl  # Unix only, like SocketCAN
+
         if not select.select([self._sock], [], [], max(0.0, timeout_s))[0]:
             return None
         frame = unpack_socketcan(self._sock.recv(_CAN_FRAME.size))
-        try:
-            import fcntl  # Unix only, like SocketCAN
-            timeval = fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(struct.calcsize("@ll")))
-            sec, usec = struct.unpack("@ll", timeval)  # struct timeval: two C longs
-            t = _wall_to_monotonic(sec + usec * 1e-6)
-        except (OSError, struct.error):
-            t = time.monotonic()
-        return (frame, t) if frame else None
+        timeval = fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(struct.calcsize("@ll")))
+        sec, usec = struct.unpack("@ll", timeval)  # struct timeval: two C longs
+        return (frame, _wall_to_monotonic(sec + usec * 1e-6)) if frame else None
 
     def close(self) -> None:
         self._sock.close()
 
 
-# --- slcan (a USB serial adapter speaking the Lawicel ASCII protocol, e.g. CANable), stdlib tty
-SLCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
-
-
+# --- slcan: a USB serial adapter speaking the Lawicel ASCII protocol (e.g. a CANable). A raw tty
+# with termios, not pyserial: the standard library does it in a few lines and adds no dependency.
 def format_slcan(frame: Frame) -> bytes:
-    """Frame -> 't' + 3 hex ID + DLC + hex data + CR.
-
-    >>> format_slcan(encode_enable(True))
-    b't47180702000000000000\\r'
-    """
+    """Frame -> b't' + 3 hex ID + DLC + hex data + CR, e.g. b't47180702000000000000\\r'."""
     return f"t{frame.can_id:03X}{len(frame.data)}{bytes(frame.data).hex().upper()}\r".encode()
 
 
@@ -407,36 +356,32 @@ def parse_slcan(line: bytes) -> Frame | None:
     line = line.strip(b"\x07\n ")
     if line[:1] not in (b"t", b"T"):
         return None
-    n = 3 if line[:1] == b"t" else 8
+    n = 3 if line[:1] == b"t" else 8  # T: a 29-bit ID
     try:
         can_id, dlc = int(line[1:1 + n], 16), int(line[1 + n:2 + n], 16)
         hexdata = line[2 + n:2 + n + 2 * dlc].decode("ascii")
         if dlc > 8 or len(hexdata) != 2 * dlc:
             raise ValueError("length")
         return Frame(can_id, bytes.fromhex(hexdata))
-    except (ValueError, UnicodeDecodeError) as e:
+    except ValueError as e:
         raise PiperError(f"malformed slcan line {line!r}") from e
 
 
 class SlcanBus:
-    """An slcan adapter on a tty, one handle for both directions, locked (flock) so that a second
-    program cannot share it: while `run` holds the port, stop the run itself (Ctrl-C, kill -INT)."""
+    """An slcan adapter at 1 Mbit/s, locked (flock) so that no second program shares it: while
+    `run` holds the port, stop the run itself (Ctrl-C, kill -INT)."""
 
-    def __init__(self, port: str = "/dev/ttyACM0", bitrate: int = PIPER_BITRATE,
-                 open_delay_s: float = 2.0):
+    def __init__(self, port: str = "/dev/ttyACM0", open_delay_s: float = 2.0):
         import fcntl
         import termios
         import tty
         self.name, self.bad_lines, self._buf, self._buf_t = f"slcan {port}", 0, b"", 0.0
-        if bitrate not in SLCAN_BITRATES:
-            raise PiperError(f"slcan has no code for {bitrate} bit/s; the PIPER uses 1000000")
         busy = (f"serial port {port} is busy: another program holds it (a running `piper.py run`, "
                 f"the piper_sdk, slcand, ModemManager); find it with `fuser -v {port}`")
         try:  # O_NONBLOCK so open() cannot hang on modem lines; blocking again below
             self._fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as e:
-            raise PiperError(busy if e.errno == errno.EBUSY else f"no serial port {port} "
-                             f"({e.strerror}): see `ls /dev/ttyACM* /dev/ttyUSB*`") from e
+            raise PiperError(f"no serial port {port} ({e.strerror}): see `ls /dev/ttyACM*`") from e
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as pyserial's exclusive=True
             tty.setraw(self._fd)
@@ -446,8 +391,7 @@ class SlcanBus:
                              f"{port} is not a serial port ({e})") from e
         os.set_blocking(self._fd, True)
         time.sleep(open_delay_s)  # as python-can: some adapters reset when the port opens
-        code = b"S%d" % SLCAN_BITRATES.index(bitrate)
-        self._write(b"\r\r\rC\r" + code + b"\rO\r")  # flush, close, set the bitrate, open
+        self._write(b"\r\r\rC\rS8\rO\r")  # flush, close, S8 = 1 Mbit/s, open
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -460,9 +404,8 @@ class SlcanBus:
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
         deadline = time.monotonic() + timeout_s
         while True:
-            while b"\r" in self._buf or b"\x07" in self._buf:  # BEL is the adapter's "error" reply
-                cut = min(i for i in (self._buf.find(b"\r"), self._buf.find(b"\x07")) if i >= 0)
-                line, self._buf = self._buf[:cut], self._buf[cut + 1:]
+            while b"\r" in self._buf:
+                line, self._buf = self._buf.split(b"\r", 1)
                 try:
                     frame = parse_slcan(line)
                 except PiperError:
@@ -473,9 +416,8 @@ class SlcanBus:
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not select.select([self._fd], [], [], remaining)[0]:
                 return None
-            self._buf, self._buf_t = self._buf + os.read(self._fd, 4096), time.monotonic()
-            if len(self._buf) > 4096:  # a line never ends: garbage, not slcan
-                self._buf, self.bad_lines = b"", self.bad_lines + 1
+            data = os.read(self._fd, 4096).replace(b"\x07", b"\r")  # BEL: the adapter's "error"
+            self._buf, self._buf_t = self._buf[-4096:] + data, time.monotonic()  # no endless line
 
     def close(self) -> None:
         with contextlib.suppress(OSError):
@@ -487,7 +429,7 @@ class SlcanBus:
 class PythonCanBus:
     """Any python-can interface, e.g. PythonCanBus("pcan", "PCAN_USBBUS1")."""
 
-    def __init__(self, interface: str, channel: str, bitrate: int = PIPER_BITRATE):
+    def __init__(self, interface: str, channel: str):
         self.name = f"python-can {interface}:{channel}"
         try:
             import can
@@ -496,7 +438,7 @@ class PythonCanBus:
                              "--slcan need nothing extra") from e
         self._can = can
         try:
-            self._bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate)
+            self._bus = can.Bus(interface=interface, channel=channel, bitrate=PIPER_BITRATE)
         except Exception as e:  # python-can raises many types here (CanError, OSError, ...)
             raise PiperError(f"python-can could not open {interface}:{channel}: {e}") from e
 
@@ -508,8 +450,7 @@ class PythonCanBus:
         msg = self._bus.recv(timeout_s)
         if msg is None or msg.is_error_frame or msg.is_remote_frame:
             return None
-        t = _wall_to_monotonic(getattr(msg, "timestamp", 0.0))
-        return Frame(msg.arbitration_id, bytes(msg.data)), t
+        return Frame(msg.arbitration_id, bytes(msg.data)), _wall_to_monotonic(msg.timestamp)
 
     def close(self) -> None:
         self._bus.shutdown()
@@ -586,15 +527,12 @@ def matrix_to_euler(r: np.ndarray) -> np.ndarray:
     return np.array([math.atan2(r[2, 1], r[2, 2]), ry, math.atan2(r[1, 0], r[0, 0])])
 
 
-def flange_to_tip(pose, tool_m: float) -> np.ndarray:
-    """(6,) flange pose -> (6,) fingertip pose (same angles): xyz + tool_m along the flange z."""
-    p = np.asarray(pose, dtype=float).copy()
-    p[:3] += euler_to_matrix(*p[3:])[:, 2] * tool_m
-    return p
-
-
 def tip_to_flange(pose, tool_m: float) -> np.ndarray:
-    return flange_to_tip(pose, -tool_m)
+    """(6,) fingertip pose -> (6,) flange pose (same angles): xyz - tool_m along the flange z;
+    a negative tool_m goes the other way, from the flange to the fingertip."""
+    p = np.asarray(pose, dtype=float).copy()
+    p[:3] -= euler_to_matrix(*p[3:])[:, 2] * tool_m
+    return p
 
 
 def world_to_base(pose_w, yaw: float, origin) -> np.ndarray:
@@ -613,7 +551,7 @@ def base_to_world(pose_b, yaw: float, origin) -> np.ndarray:
 
 def wrist_radius(tip_pose_b, tool_m: float) -> float:
     """Distance (m) of the wrist centre from the base z axis, where the arm's IK flips J1."""
-    wrist = flange_to_tip(tip_pose_b, -tool_m - WRIST_TO_FLANGE_M)
+    wrist = tip_to_flange(tip_pose_b, tool_m + WRIST_TO_FLANGE_M)
     return float(math.hypot(wrist[0], wrist[1]))
 
 
@@ -621,19 +559,20 @@ def wrist_radius(tip_pose_b, tool_m: float) -> float:
 # 5. A simulated PIPER, no kinematics: the truths a real arm would tell where the guards need them
 # =================================================================================================
 SIM_JOINTS = (0.0, 1.2, -1.0, 0.0, 0.6, 0.0)  # rad, J2..J6 as reported (J1 follows the wrist)
+SIM_MAX_STEP = np.array([1.0] * 3 + [4.0] * 3)  # m/s, rad/s: how fast the simulated flange moves
 
 
 class SimPiper:
-    """A simulated PIPER on a MemoryBus port, feedback at ~200 Hz. Its flange follows complete
-    0x152-0x154 targets with a first-order lag (lag_s), settling sag_m low (a steady tracking
-    error); J1 reads the wrist's azimuth, so it jumps when the wrist crosses the base axis, as the
-    real IK's does; lowest_tip_z is the lowest its fingertip has been. Drivers report enabled
-    enable_delay_s after 0x471; 0x151 is taken unless ignore_mode; 0x150 01 stops it. Faults to
-    set: arm_status, teach_input (ignores every command), mute (no feedback), q[1:]."""
+    """A simulated PIPER on a MemoryBus port, feedback at ~200 Hz. Its flange echoes the last
+    complete 0x152-0x154 target, SIM_MAX_STEP at most, settling sag_m low (a steady tracking
+    error); J1 reads the wrist's azimuth atan2(y, x), so it jumps when the wrist crosses the base
+    axis, as the real IK's does; lowest_tip_z is the lowest the fingertip has been. Drivers report
+    enabled enable_delay_s after 0x471; 0x151 is taken unless ignore_mode; 0x150 01 stops it.
+    Faults to set: arm_status, teach_input (deaf to commands), mute (no feedback), q[1:]."""
 
     def __init__(self, port: MemoryPort, pose=None, enable_delay_s: float = 0.02,
-                 lag_s: float = 0.03, sag_m: float = 0.0):
-        self.port, self.enable_delay_s, self.lag_s, self.sag_m = port, enable_delay_s, lag_s, sag_m
+                 sag_m: float = 0.0):
+        self.port, self.enable_delay_s, self.sag_m = port, enable_delay_s, sag_m
         ready = world_to_base([*SIM_HOME_W, 0, 0, 0], math.pi / 2, np.array([0.35, 0.0, 0.0]))
         self.pose = tip_to_flange(ready, TOOL_M) if pose is None else np.array(pose, dtype=float)
         self.q = np.r_[self._j1(), SIM_JOINTS[1:]]  # (6,) rad
@@ -655,30 +594,28 @@ class SimPiper:
         self.port.close()
 
     def _j1(self) -> float:  # the wrist's azimuth: flips by pi when it crosses the base axis
-        wrist = flange_to_tip(self.pose, -WRIST_TO_FLANGE_M)
+        wrist = tip_to_flange(self.pose, WRIST_TO_FLANGE_M)
         return math.atan2(wrist[1], wrist[0])
 
     def _loop(self) -> None:
         tick, last = 0, time.monotonic()
         while not self._stop.wait(0.005):
             while (got := self.port.recv(0)) is not None:
-                self._handle(got[0])
+                self._handle(*got[0])
             now = time.monotonic()
             self._step(now - last)
-            if not self.mute:
-                for frame in self._feedback(drivers=tick % 5 == 0):  # driver info 5x slower
-                    self.port.send(frame)
+            for frame in () if self.mute else self._feedback(drivers=tick % 5 == 0):
+                self.port.send(frame)
             tick, last = tick + 1, now
 
-    def _handle(self, frame: Frame) -> None:
-        cid, d = frame.can_id, bytes(frame.data)
+    def _handle(self, cid: int, d: bytes) -> None:
         if self.teach_input:
             return
         if cid == ID_ENABLE and d[1] == 0x02 and not self.enabled and self.enable_at is None:
             self.enable_at = time.monotonic() + self.enable_delay_s
         elif cid == ID_MODE and d[0] == CTRL_CAN and self.enabled and not self.ignore_mode:
             self.ctrl_mode, self.move_mode = CTRL_CAN, d[1]
-        elif cid == 0x150 and d[0] == 0x01:
+        elif cid == ID_ESTOP and d[0] == 0x01:
             self.arm_status, self.target = ARM_ESTOP, None
         elif cid in ID_END_POSE:  # a target counts once all three frames arrived, 0x154 last
             self._parts[cid] = struct.unpack(">ii", d)
@@ -697,24 +634,24 @@ class SimPiper:
                 and self.target is not None):
             goal = self.target - [0, 0, self.sag_m, 0, 0, 0]
             err = np.r_[goal[:3] - self.pose[:3], wrap_angle(goal[3:] - self.pose[3:])]
-            self.pose = self.pose + err * (1.0 - math.exp(-dt / self.lag_s))  # first-order lag
+            self.pose = self.pose + np.clip(err, -SIM_MAX_STEP * dt, SIM_MAX_STEP * dt)
             self.pose[3:] = wrap_angle(self.pose[3:])
-        self.lowest_tip_z = min(self.lowest_tip_z, float(flange_to_tip(self.pose, TOOL_M)[2]))
+        self.lowest_tip_z = min(self.lowest_tip_z, float(tip_to_flange(self.pose, -TOOL_M)[2]))
         j1 = self._j1()
         self.max_j1_step = max(self.max_j1_step, abs(float(wrap_angle(j1 - self.q[0]))))
         self.q[0] = j1
 
     def _feedback(self, drivers: bool) -> list[Frame]:
+        """0x2A1, 0x2A2-0x2A7, 0x2A8 and, if drivers, 0x261-0x266 (24.0 V, 30 C, 28 C, 0 A)."""
         ctrl = CTRL_LINKAGE_TEACH_INPUT if self.teach_input else self.ctrl_mode
         moving = (self.target is not None
                   and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4)
-        status = ArmStatus(ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)
-        frames = [encode_arm_status(status), *encode_end_pose(self.pose, ID_END_POSE_FB),
-                  *encode_joints(self.q, ID_JOINTS_FB),
-                  encode_gripper_feedback(self.gripper_m, 0, 0)]
-        bits = ENABLED_BIT if self.enabled else 0
-        return frames + [encode_motor_low_speed(m, 24.0, 30.0, 28.0, bits, 0.0)
-                         for m in range(1, 7) if drivers]
+        status = struct.pack(">6BH", ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)
+        gripper = struct.pack(">ihBx", round(self.gripper_m * M_TO_WIRE), 0, 0)
+        driver = struct.pack(">HhbBH", 240, 30, 28, ENABLED_BIT if self.enabled else 0, 0)
+        return [Frame(ID_ARM_STATUS, status), *encode_end_pose(self.pose, ID_END_POSE_FB),
+                *encode_joints(self.q), Frame(ID_GRIPPER_FB, gripper),
+                *(Frame(i, driver) for i in (ID_DRIVERS if drivers else ()))]
 
 
 # =================================================================================================
@@ -735,8 +672,7 @@ class SafetyLimits:
     policy_timeout_s: float = 1.0  # once moving, no new command for this long: the watchdog holds
 
     def __post_init__(self):
-        self.box_min_m = tuple(map(float, self.box_min_m))
-        self.box_max_m = tuple(map(float, self.box_max_m))
+        self.box_min_m, self.box_max_m = tuple(self.box_min_m), tuple(self.box_max_m)
         if len(self.box_min_m) != 3 or any(a >= b for a, b in zip(self.box_min_m, self.box_max_m)):
             raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max "
                              f"{self.box_max_m}")
@@ -786,8 +722,6 @@ class PiperState:
     arrived: dict = field(default_factory=dict)  # CAN ID (or "foreign": a commander's) -> time
     joint_jump: str = ""  # set by the reader when a joint's feedback jumped; the arm then holds
     counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign
-    shifted_ids: bool = False  # feedback on 0x2Bx / 0x2Cx: a 0x470 ID offset is set
-    last_error: str = ""  # the last transport error the reader saw
 
     def ages(self, now: float) -> dict[str, float]:
         """Seconds since each kind of FEEDBACK_IDS arrived, from its oldest frame (inf: never)."""
@@ -809,19 +743,17 @@ def _ctrl_c_deferred():
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
-        if caught and callable(previous):
-            previous(signal.SIGINT, None)
-        elif caught and previous != signal.SIG_IGN:
+        signal.signal(signal.SIGINT, previous)
+        if caught:
             raise KeyboardInterrupt
 
 
 class PiperArm:
-    """A PIPER behind a Transport, safety on: connect() starts the reader and the watchdog;
+    """A PIPER behind a transport, safety on: connect() starts the reader and the watchdog;
     enable(); enter_can_control() (confirmed from 0x2A1); move_to_pose() each step; stop() holds."""
 
-    def __init__(self, transport: Transport, limits: SafetyLimits | None = None,
-                 dry_run: bool = False, echo=print):
+    def __init__(self, transport, limits: SafetyLimits | None = None, dry_run: bool = False,
+                 echo=print):
         self.transport, self.dry_run, self._echo = transport, dry_run, echo
         self.limits = limits or SafetyLimits()
         self.clipped, self.last_clip = 0, ""  # how many commands a limit changed, and why the last
@@ -837,14 +769,14 @@ class PiperArm:
 
     def tip(self, st: PiperState | None = None) -> np.ndarray:
         """(6,) measured fingertip pose, base frame."""
-        return flange_to_tip((st or self.state()).ee_pose, self.limits.tool_m)
+        return tip_to_flange((st or self.state()).ee_pose, -self.limits.tool_m)
 
     def _reader(self) -> None:
         while not self._stop.is_set():
             try:
                 got = self.transport.recv(READ_POLL_S)
-            except Exception as e:  # a pulled adapter: note it, keep trying; staleness trips
-                self._state.last_error = f"{type(e).__name__}: {e}"
+            except Exception as e:  # a pulled adapter: say so, keep trying; staleness trips
+                log.warning("piper: %s: %s", self.transport.name, e)
                 self._stop.wait(READ_POLL_S)
                 continue
             if got is not None:
@@ -865,7 +797,6 @@ class PiperArm:
                 st.counts["malformed"] += 1
                 return
             st.counts["decoded" if msg else "unknown"] += 1
-            st.shifted_ids |= frame.can_id in SHIFTED_FEEDBACK_IDS
             previous_t = st.arrived.get(frame.can_id, -math.inf)
             if msg is not None:
                 st.arrived[frame.can_id] = t
@@ -891,21 +822,17 @@ class PiperArm:
             self._threads.append(threading.Thread(target=target, daemon=True))
             self._threads[-1].start()
         deadline = time.monotonic() + timeout_s
-        while True:
+        while time.monotonic() < deadline:
             st = self.state()
             ages = st.ages(time.monotonic())
             missing = [k for k in ("status", "ee_pose", "joints") if ages[k] == math.inf]
             if not missing:
                 return st
-            if time.monotonic() > deadline:
-                break
             time.sleep(0.005)
-        hint = ("a 0x470 ID offset is set (feedback on 0x2Bx/0x2Cx)" if st.shifted_ids else
-                "a teach-input (master) arm reports no joints" if st.counts["frames"] else
-                "check the arm's power, the CAN-H/CAN-L wiring and the bitrate (1000000)")
         raise PiperError(f"no {', '.join(missing)} feedback on {self.transport.name} within "
-                         f"{timeout_s} s ({st.counts['frames']} frames): {hint}; `cansend can0 "
-                         f"470#FC00000000000000` makes it a motion-output arm. {st.last_error}")
+                         f"{timeout_s} s ({st.counts['frames']} frames): check the arm's power, "
+                         "the CAN-H/CAN-L wiring and the bitrate (1000000); a teach-input arm or "
+                         "a 0x470 ID offset: `cansend can0 470#FC00000000000000`")
 
     def _send_group(self, frames: list[Frame]) -> None:
         """Send frames back to back: no other group in between, no Ctrl-C in the middle."""
@@ -947,37 +874,37 @@ class PiperArm:
             raise SafetyError("the drivers are not all reported enabled: enable() first")
         return st
 
+    def _confirm(self, frame: Frame, period_s: float, timeout_s: float, done) -> bool:
+        """Send frame every period_s until done(state, t0) holds, t0 the first send (a dry run
+        confirms at once); False after timeout_s."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 <= timeout_s:
+            self._send_group([frame])
+            time.sleep(period_s)
+            if self.dry_run or done(self.state(), t0):
+                return True
+        return False
+
     def enable(self, timeout_s: float = 5.0) -> None:
         """0x471 07 02 every 10 ms (as the SDK's EnablePiper) until all six drivers report enabled
-        in frames newer than the first (ages < 0). The gripper is left alone: it may hold one."""
-        t0 = time.monotonic()
-        while True:
-            self._send_group([encode_enable(True)])
-            st = self.state()
-            if self.dry_run or (st.ages(t0)["drivers"] < 0 and st.drivers_enabled()):
-                return
-            teach = st.status and st.status.ctrl_mode == CTRL_LINKAGE_TEACH_INPUT
-            if teach or time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check "
-                                 "the arm's stop button, its 24 V supply and `python piper.py "
-                                 "status` (a teach-input arm?)")
-            time.sleep(0.01)
+        in frames newer than the first. The gripper is left alone: it may hold something."""
+        def done(st, t0):
+            return st.ages(t0)["drivers"] < 0 and st.drivers_enabled()
+        if not self._confirm(encode_enable(), 0.01, timeout_s, done):
+            raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check the "
+                             "stop button, the 24 V supply and `python piper.py status`")
 
     def enter_can_control(self, speed_pct: float = 30.0, timeout_s: float = 1.0) -> None:
         """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both."""
-        frame, t0 = encode_mode(MOVE_P, speed_pct), time.monotonic()
+        def done(st, t0):
+            mode = (st.status.ctrl_mode, st.status.mode_feed)
+            return st.ages(t0)["status"] < 0 and mode == (CTRL_CAN, MOVE_P)
         self._check_ready()
-        while True:
-            self._send_group([frame])
-            time.sleep(0.05)
-            st = self.state()
-            mode = st.status and (st.status.ctrl_mode, st.status.mode_feed)
-            if self.dry_run or (st.ages(t0)["status"] < 0 and mode == (CTRL_CAN, MOVE_P)):
-                break
-            if time.monotonic() - t0 > timeout_s:
-                raise PiperError(f"the arm did not confirm CAN control in MOVE P within "
-                                 f"{timeout_s} s (it reports {st.status.describe()}): check the "
-                                 "teach pendant and `python piper.py status`")
+        frame = encode_mode(speed_pct)
+        if not self._confirm(frame, 0.05, timeout_s, done):
+            raise PiperError(f"the arm did not confirm CAN control in MOVE P within {timeout_s} s "
+                             f"(it reports {self.state().status.describe()}): check the teach "
+                             "pendant and `python piper.py status`")
         self._speed_pct = frame.data[2]
 
     def move_to_pose(self, pose, gripper_m: float | None = None,
@@ -990,7 +917,7 @@ class PiperArm:
         with self._send_lock:
             st = self._check_ready()
             target, notes = limit_target(pose, self.tip(st), self._target, self.limits)
-            frames = [encode_mode(MOVE_P, self._speed_pct),
+            frames = [encode_mode(self._speed_pct),
                       *encode_end_pose(tip_to_flange(target, self.limits.tool_m))]
             if gripper_m is not None:
                 width = min(max(gripper_m, 0.0), GRIPPER_OPEN_M)
@@ -1005,9 +932,10 @@ class PiperArm:
                 self._last_command_t, self._target = time.monotonic(), target
         return target
 
-    def _hold(self, reason: str, send_target: bool = True) -> None:
+    def _hold(self, reason: str) -> None:
         """Take no more targets; with fresh feedback, target the measured pose so the arm stops
-        there (the one target that skips limit_target: it is where the arm already is)."""
+        there (the one target that skips limit_target: it is where the arm already is); with
+        stale feedback send nothing, blind."""
         with self._send_lock:
             if self.hold_reason:
                 return
@@ -1016,29 +944,24 @@ class PiperArm:
             st = self.state()
             ages = st.ages(time.monotonic())
             fresh = max(ages["status"], ages["ee_pose"]) <= self.limits.feedback_timeout_s
-            if send_target and fresh and self._target is not None and not st.status.arm_status:
+            if fresh and self._target is not None and not st.status.arm_status:
                 try:
-                    self._send_group([encode_mode(MOVE_P, self._speed_pct),
-                                      *encode_end_pose(st.ee_pose)])
+                    self._send_group([encode_mode(self._speed_pct), *encode_end_pose(st.ee_pose)])
                 except Exception as e:
                     log.error("piper: could not send the hold target: %s", e)
 
     def _watchdog(self) -> None:
+        """Once moving, hold on whatever move_to_pose would refuse, and on a stalled policy."""
         while not self._stop.wait(WATCHDOG_PERIOD_S):
+            if self._target is None or self.hold_reason:  # not moving yet, or holding
+                continue
             try:
-                st, now = self.state(), time.monotonic()
-                stale = max(v for k, v in st.ages(now).items() if k != "drivers")
-                if self._target is None or self.hold_reason:  # not moving yet, or holding
-                    continue
-                if stale > self.limits.feedback_timeout_s:
-                    self._hold(f"watchdog: feedback stale for {stale:.2f} s", send_target=False)
-                elif st.joint_jump:
-                    self._hold(f"watchdog: {st.joint_jump}")
-                elif now - self._last_command_t > self.limits.policy_timeout_s:
-                    idle = now - self._last_command_t
+                self._check_ready()
+                idle = time.monotonic() - self._last_command_t
+                if idle > self.limits.policy_timeout_s:
                     self._hold(f"watchdog: no command for {idle:.2f} s (policy stalled?)")
-            except Exception as e:  # the watchdog must outlive any bug: hold without sending
-                self._hold(f"watchdog error {type(e).__name__}: {e}", send_target=False)
+            except Exception as e:  # a refusal, or a bug: the watchdog must outlive it
+                self._hold(f"watchdog: {e}")
 
     def stop(self) -> None:
         """Hold: the measured pose becomes the target (motors stay on); moves are refused."""
@@ -1055,7 +978,7 @@ class PiperArm:
 def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
     """The decoded feedback, as `python piper.py status` prints it (mm and deg)."""
     mm_deg = np.r_[1e3, 1e3, 1e3, np.degrees([1, 1, 1])]
-    tip = flange_to_tip(st.ee_pose, tool_m)
+    tip = tip_to_flange(st.ee_pose, -tool_m)
     return "\n".join([f"arm:     {st.status.describe()}",
                       f"joints:  {np.round(np.degrees(st.joints), 2).tolist()} deg",
                       f"flange:  x y z rx ry rz {np.round(st.ee_pose * mm_deg, 1).tolist()}",
@@ -1265,7 +1188,7 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cf
 # =================================================================================================
 # 8. CLI: status, ready, run, estop
 # =================================================================================================
-def open_bus(args) -> tuple[Transport, SimPiper | None]:
+def open_bus(args) -> tuple[object, SimPiper | None]:
     """The transport the flags name, and the simulated arm behind it for --sim."""
     if args.sim:
         bus = MemoryBus()

@@ -1513,26 +1513,21 @@ def test_piper_end_pose_vector():
 
 
 def test_piper_joint_vector():
-    q = np.radians([10, -20, 30, -40, 50, -60])
-    assert _piper_hex(piper.encode_joints(q)) == [(0x155, "00002710ffffb1e0"), (0x156, "00007530ffff63c0"),
-                                                  (0x157, "0000c350ffff15a0")]
+    q = np.radians([10, -20, 30, -40, 50, -60])  # the feedback the simulated arm sends, the SDK's layout
+    assert _piper_hex(piper.encode_joints(q)) == [(0x2A5, "00002710ffffb1e0"), (0x2A6, "00007530ffff63c0"),
+                                                  (0x2A7, "0000c350ffff15a0")]
 
 
 def test_piper_mode_gripper_enable_stop_vectors():
-    assert piper.encode_mode(piper.MOVE_P, 50) == piper.Frame(0x151, bytes.fromhex("0100320000000000"))
-    assert piper.encode_mode(piper.MOVE_J, 100).data.hex() == "0101640000000000"
-    assert piper.encode_mode(piper.MOVE_L, 0).data.hex() == "0102000000000000"
+    assert piper.encode_mode(50) == piper.Frame(0x151, bytes.fromhex("0100320000000000"))
+    assert piper.encode_mode(100).data.hex() == "0100640000000000"
+    assert piper.encode_mode(0).data.hex() == "0100000000000000"
     assert piper.encode_gripper(0.050, 1.0) == piper.Frame(0x159, bytes.fromhex("0000c35003e80100"))
-    assert piper.encode_gripper(0.0, 1.0, enable=False, clear_error=True).data.hex() == "0000000003e80200"
-    assert piper.encode_gripper(0.07, 5.0, enable=True, clear_error=True).data.hex() == "0001117013880300"
-    assert piper.encode_gripper(0.01, 0.0, enable=False).data.hex() == "0000271000000000"
-    assert piper.encode_enable(True) == piper.Frame(0x471, bytes.fromhex("0702000000000000"))
-    assert piper.encode_enable(False) == piper.Frame(0x471, bytes.fromhex("0701000000000000"))
+    assert piper.encode_gripper(0.07, 5.0).data.hex() == "0001117013880100"
+    assert piper.encode_gripper(0.01, 0.0).data.hex() == "0000271000000100"
+    assert piper.encode_enable() == piper.Frame(0x471, bytes.fromhex("0702000000000000"))
     assert piper.encode_estop() == piper.Frame(0x150, bytes.fromhex("0100000000000000"))
-    assert piper.encode_reset() == piper.Frame(0x150, bytes.fromhex("0200000000000000"))
-    assert piper.encode_master_slave() == piper.Frame(0x470, bytes.fromhex("fc00000000000000"))
-    assert piper.encode_master_slave(motion_output=False).data[0] == 0xFA
-    assert str(piper.encode_mode(piper.MOVE_P, 50)) == "151#0100320000000000"  # cansend syntax
+    assert str(piper.encode_mode(50)) == "151#0100320000000000"  # cansend syntax
 
 
 def test_piper_decode_feedback_vectors():
@@ -1559,15 +1554,10 @@ def test_piper_feedback_round_trip():
         for k in range(2):
             assert abs(p.values[k] - pose[p.first + k]) <= half_lsb[p.first + k] + 1e-12
     q = (0.1, 1.5, -2.0, 0.3, -1.0, 2.0)
-    for j in map(piper.decode, piper.encode_joints(q, piper.ID_JOINTS_FB)):
+    for j in map(piper.decode, piper.encode_joints(q)):
         assert j.kind == "joints" and np.abs(np.subtract(j.values, q[j.first:j.first + 2])).max() <= 0.5 / piper.RAD_TO_WIRE
     # the command frames share the feedback layout (the simulated arm reads them so)
     assert [f.data for f in piper.encode_end_pose(pose)] == [f.data for f in piper.encode_end_pose(pose, piper.ID_END_POSE_FB)]
-    status = piper.ArmStatus(1, 0, 2, 0, 1, 7, 0x2101)
-    assert piper.decode(piper.encode_arm_status(status)) == status
-    assert piper.decode(piper.encode_gripper_feedback(0.0421, -0.75, 0x40)) == piper.GripperFeedback(0.0421, -0.75, 0x40)
-    assert piper.decode(piper.encode_motor_low_speed(6, 24.1, 35, -3, 0x40, 0.123)) == \
-        piper.MotorLowSpeed(6, 24.1, 35.0, -3.0, 0x40, 0.123)
 
 
 def test_piper_rounding_and_range_errors():
@@ -1582,9 +1572,8 @@ def test_piper_rounding_and_range_errors():
            lambda: piper.encode_gripper(-0.001, 1.0),
            lambda: piper.encode_gripper(0.2, 1.0),
            lambda: piper.encode_gripper(0.05, 5.1),
-           lambda: piper.encode_mode(piper.MOVE_P, 101),
-           lambda: piper.encode_mode(piper.MOVE_P, -1),
-           lambda: piper.encode_mode(3, 50)]  # MOVE C is not supported
+           lambda: piper.encode_mode(101),
+           lambda: piper.encode_mode(-1)]
     for make in bad:
         with pytest.raises(piper.PiperError):
             make()
@@ -1620,7 +1609,7 @@ def test_piper_doctests_and_geometry():
 
 
 def test_piper_slcan_format_and_parse():
-    assert piper.format_slcan(piper.encode_enable(True)) == b"t47180702000000000000\r"
+    assert piper.format_slcan(piper.encode_enable()) == b"t47180702000000000000\r"
     assert piper.parse_slcan(b"t2A1801000000000000000") == piper.Frame(0x2A1, bytes.fromhex("0100000000000000"))
     assert piper.parse_slcan(b"t1233aabbcc1a2b") == piper.Frame(0x123, b"\xaa\xbb\xcc")  # with timestamp
     assert piper.parse_slcan(b"T000002A120102") == piper.Frame(0x2A1, b"\x01\x02")  # extended
@@ -1639,7 +1628,7 @@ def test_piper_slcan_over_a_pty():
             assert _piper_wait(lambda: select.select([master], [], [], 0.05)[0], 2.0)
             init += os.read(master, 100)
         assert b"C\r" in init and b"S8\r" in init and init.index(b"S8\r") < init.index(b"O\r")
-        bus.send(piper.encode_enable(True))
+        bus.send(piper.encode_enable())
         assert os.read(master, 100) == b"t47180702000000000000\r"
         # an ack, a garbled line, then one frame split across two writes
         os.write(master, b"z\rt2A1XX\rt2A18010000")
@@ -1670,14 +1659,12 @@ def test_piper_slcan_busy_and_missing_port():
         os.close(slave)
     with pytest.raises(piper.PiperError, match="no serial port"):
         piper.SlcanBus("/dev/piper-test-no-such-port", open_delay_s=0.0)
-    with pytest.raises(piper.PiperError, match="bit/s"):
-        piper.SlcanBus("/dev/null", bitrate=33_333, open_delay_s=0.0)
 
 
 def test_piper_socketcan_pack_and_interface_checks(tmp_path):
-    raw = piper.pack_socketcan(piper.encode_enable(True))
+    raw = piper.pack_socketcan(piper.encode_enable())
     assert raw == (0x471).to_bytes(4, sys.byteorder) + bytes.fromhex("08000000" "0702000000000000")
-    assert piper.unpack_socketcan(raw) == piper.encode_enable(True)
+    assert piper.unpack_socketcan(raw) == piper.encode_enable()
     ext = piper._CAN_FRAME.pack(0x2A1 | piper.CAN_EFF_FLAG, 2, b"\x01\x02".ljust(8, b"\0"))
     assert piper.unpack_socketcan(ext) == piper.Frame(0x2A1, b"\x01\x02")
     assert piper.unpack_socketcan(piper._CAN_FRAME.pack(0x20000004, 8, bytes(8))) is None  # error frame
@@ -1785,7 +1772,7 @@ def test_piper_refuses_error_state_master_foreign_commander_and_joint_limits():
         sim.q[2] = -1.0
         assert _piper_wait(lambda: arm.state().joints[2] < -0.9)
         arm.move_to_pose(tip)  # fine again
-        bus.open("master").send(piper.encode_joints(np.zeros(6))[0])  # a teach arm sends 0x155
+        bus.open("master").send(piper.Frame(0x155, bytes(8)))  # a teach arm sends joint targets
         assert _piper_wait(lambda: arm.state().counts["foreign_commands"] == 1)
         with pytest.raises(piper.SafetyError, match="another node"):
             arm.move_to_pose(tip)
@@ -1844,7 +1831,7 @@ def test_piper_watchdog_stale_feedback_sends_nothing_blind():
         assert sum(1 for _, name, _f in bus.log if name == "memory:host") == n_sent
 
 
-def test_piper_reader_survives_malformed_frames_and_names_shifted_ids():
+def test_piper_reader_survives_malformed_frames():
     with _piper_sim_arm(enable=False) as (bus, sim, arm, _):
         noise = bus.open("noise")
         for frame in (piper.Frame(0x2A1, b"\x00"), piper.Frame(0x2A5, bytes.fromhex("7fffffff00000000")),
@@ -1853,14 +1840,11 @@ def test_piper_reader_survives_malformed_frames_and_names_shifted_ids():
         assert _piper_wait(lambda: arm.state().counts["malformed"] == 3 and arm.state().counts["unknown"] == 2)
         n = arm.state().counts["decoded"]
         assert _piper_wait(lambda: arm.state().counts["decoded"] > n + 20)  # still reading
-        assert all(t.is_alive() for t in arm._threads) and arm.state().shifted_ids
+        assert all(t.is_alive() for t in arm._threads)
     bus = piper.MemoryBus()
     arm = piper.PiperArm(bus.open("host"))
     try:
-        with pytest.raises(piper.PiperError, match="power.*1000000"):
-            arm.connect(timeout_s=0.2)
-        bus.open("shifted").send(piper.Frame(0x2B1, bytes(8)))
-        with pytest.raises(piper.PiperError, match="0x470"):
+        with pytest.raises(piper.PiperError, match="power.*1000000.*0x470"):
             arm.connect(timeout_s=0.2)
     finally:
         arm.close()
@@ -1930,7 +1914,6 @@ def test_piper_run_observation_contract_and_gripper():
     assert o["ee_pose"].dtype == np.float32 and o["gripper"].shape == () and o["gripper"].dtype == np.float32
     # the ee_pose is the fingertip in the simulator's frame, gripper down (rpy 0), at the demos' start
     assert o["ee_pose"] == pytest.approx([0.0, -0.02, 0.12, 0, 0, 0], abs=1e-4)
-    assert piper.decode(piper.Frame(0x2A8, piper.encode_gripper_feedback(0, 0, 0).data)).width_m == 0.0
     assert [piper.encode_gripper(0.0, 1.0)] == _piper_sent(bus, 0x159)[-1:]  # grip > 0 closes, as in the simulator
 
 
