@@ -130,8 +130,7 @@ def to_wire(value: float, scale: float, limit: int, what: str, low: int | None =
     """SI value -> round(value * scale), checked to lie in [low (default -limit), limit]."""
     v, low = float(value), -limit if low is None else low
     if not (math.isfinite(v) and low <= round(v * scale) <= limit):
-        raise PiperError(f"{what} = {v:.6g} is outside its wire range "
-                         f"[{low / scale:.6g}, {limit / scale:.6g}]")
+        raise PiperError(f"{what} = {v:.6g} is outside [{low / scale:.6g}, {limit / scale:.6g}]")
     return round(v * scale)
 
 
@@ -145,8 +144,7 @@ def _pair_frames(ids, values, scales, limits, names: str) -> list[Frame]:
 
 
 def encode_mode(speed_pct: float) -> Frame:
-    """0x151: CAN command control, MOVE P, at speed_pct (0..100 %); B3 0x00 position-velocity
-    (0xAD would be MIT), B4 dwell 0, B5 installation 0, as the SDK sends it.
+    """0x151: CAN control, MOVE P, speed_pct (0..100 %), position-velocity (not MIT), as the SDK.
 
     >>> str(encode_mode(50))
     '151#0100320000000000'
@@ -168,8 +166,8 @@ def encode_joints(q) -> list[Frame]:
 
 
 def encode_gripper(width_m: float, effort_nm: float) -> Frame:
-    """0x159: opening (m, 0 closed), effort limit (N*m), B6 0x01 enable (the SDK's English table
-    says 0.001 degree; its API and Chinese docs say 0.001 mm, used here).
+    """0x159: opening (m, 0 closed; 0.001 mm as the SDK's API, not its table's 0.001 degree),
+    effort limit (N*m), B6 0x01 enable.
 
     >>> str(encode_gripper(0.050, 1.0))
     '159#0000C35003E80100'
@@ -851,8 +849,7 @@ class PiperArm:
         ages, s = st.ages(now), st.status
         for key in ("status", "ee_pose", "joints"):
             if ages[key] > self.limits.feedback_timeout_s:
-                raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s old): check the "
-                                  "cable and the arm")
+                raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s): check the cable")
         if st.joint_jump:
             raise SafetyError(st.joint_jump + " (the IK flipped near the base axis?)")
         for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
@@ -861,16 +858,13 @@ class PiperArm:
                                   f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
             raise SafetyError(f"the arm is under {_name(CTRL_MODE_NAMES, s.ctrl_mode)} control, "
-                              "deaf to CAN; a teach-input arm needs `cansend can0 "
-                              "470#FC00000000000000`")
+                              "deaf to CAN (teach-input: `cansend can0 470#FC00000000000000`)")
         if now - st.arrived.get("foreign", -math.inf) < FOREIGN_COMMAND_WINDOW_S:
-            raise SafetyError("another node sends motion commands on this bus (a teach-input arm "
-                              "or another program): unplug it or stop it")
+            raise SafetyError("another node sends motion commands on this bus: stop it")
         if s.arm_status != ARM_NORMAL or s.err_code & 0x3F:
-            raise SafetyError(f"the arm reports {s.describe()}; after a quick stop only a reset "
-                              "(0x150 02: THE ARM DROPS, support it) or a power cycle clears it")
-        drivers_off = ages["drivers"] > DRIVER_INFO_TIMEOUT_S or not st.drivers_enabled()
-        if drivers_off and not self.dry_run:
+            raise SafetyError(f"the arm reports {s.describe()} (README: Stopping)")
+        drivers_on = ages["drivers"] <= DRIVER_INFO_TIMEOUT_S and st.drivers_enabled()
+        if not (drivers_on or self.dry_run):
             raise SafetyError("the drivers are not all reported enabled: enable() first")
         return st
 
@@ -990,26 +984,21 @@ def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
 # =================================================================================================
 # 7. Cameras, policy glue, the control loop
 # =================================================================================================
-class BlankCamera:
-    """Black frames, for --sim and dry runs without cameras."""
+class Camera:
+    """read() -> (H, W, 3) uint8 RGB from a V4L2 / OpenCV capture, its mode set and checked:
+    width x height, FOURCC, a one-frame buffer (the default ~4 frames add ~100 ms of lag).
+    Camera(None) gives black frames, for --sim and dry runs."""
 
-    def read(self) -> np.ndarray:
-        return np.zeros((480, 640, 3), np.uint8)  # (H, W, 3) uint8 RGB
-
-    def close(self) -> None:
-        pass
-
-
-class OpenCVCamera:
-    """A V4L2 / OpenCV capture with its mode set and checked: width x height, FOURCC, a one-frame
-    buffer (the default queue of ~4 frames adds ~100 ms of lag). read() gives (H, W, 3) RGB."""
-
-    def __init__(self, source: str, width: int = 640, height: int = 480, fourcc: str = "MJPG"):
+    def __init__(self, source: str | None, width: int = 640, height: int = 480,
+                 fourcc: str = "MJPG"):
+        self.name, self.shape, self._cap = source, (height, width, 3), None
+        if source is None:
+            return
         try:
             import cv2
         except ImportError as e:
             raise PiperError("OpenCV is not installed: `pip install opencv-python`") from e
-        self.name, self._cap = source, cv2.VideoCapture(int(source) if source.isdigit() else source)
+        self._cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
         if not self._cap.isOpened():
             raise PiperError(f"cannot open camera {source!r}: check `v4l2-ctl --list-devices`")
         self._cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
@@ -1022,19 +1011,21 @@ class OpenCVCamera:
         if not ok or bgr is None:  # /dev/video1, /dev/video3 ... are often metadata nodes
             raise PiperError(f"camera {source!r} delivers no frames (a metadata node? "
                              "`v4l2-ctl --list-devices` lists each camera's capture node first)")
-        if bgr.shape[:2] != (height, width):
-            raise PiperError(f"camera {source!r} gives {bgr.shape[1]}x{bgr.shape[0]}, not "
-                             f"{width}x{height} {fourcc}: pick a mode from "
-                             f"`v4l2-ctl -d {source} --list-formats-ext`")
+        if bgr.shape != self.shape:
+            raise PiperError(f"camera {source!r} gives {bgr.shape[1]}x{bgr.shape[0]}, not {width}x"
+                             f"{height} {fourcc}: see `v4l2-ctl -d {source} --list-formats-ext`")
 
     def read(self) -> np.ndarray:
+        if self._cap is None:
+            return np.zeros(self.shape, np.uint8)
         ok, bgr = self._cap.read()
         if not ok:
             raise PiperError(f"camera {self.name!r} stopped delivering frames")
         return np.ascontiguousarray(bgr[..., ::-1])  # OpenCV is BGR; the policy wants RGB
 
     def close(self) -> None:
-        self._cap.release()
+        if self._cap is not None:
+            self._cap.release()
 
 
 def square_resize(image: np.ndarray, size: int) -> np.ndarray:
@@ -1055,8 +1046,7 @@ def load_policy(ckpt: str, device: str = "cpu"):
     try:
         import acvla  # lazily: status, ready and estop need no torch
     except ImportError as e:
-        raise PiperError(f"cannot import acvla.py ({e}): run from the repository root with its "
-                         "requirements") from e
+        raise PiperError(f"cannot import acvla.py ({e}): run from the repository root") from e
     if not hasattr(acvla, "load_policy"):
         raise PiperError("acvla.py has no load_policy(ckpt, device): update your checkout")
     return acvla.load_policy(ckpt, device=device)
@@ -1080,18 +1070,15 @@ class DemoPolicy:
 def step_target(target, action, rate_hz: float, max_speed_m_s: float, max_rot_speed: float,
                 free_rotation: bool) -> tuple[np.ndarray, float]:
     """Held target (6,) + action (7,) -> (next held target, gripper opening m), as the simulator's
-    step: target += delta, here at most max_speed / rate (m, Euclidean) and max_rot_speed / rate
-    (rad, per angle; none unless free_rotation: the demos hold the gripper pointing down). The
-    simulator closes the gripper for grip > 0, else opens it."""
+    step: target += delta, at most max_speed / rate (m) and max_rot_speed / rate (rad, per angle;
+    none unless free_rotation: the demos keep the gripper down); grip > 0 closes, else opens."""
     a = np.asarray(action, dtype=float).reshape(-1)
     if a.shape != (7,) or not np.all(np.isfinite(a)):
         raise SafetyError(f"the policy returned {a.tolist()}, not 7 finite numbers")
     cap = max_speed_m_s / rate_hz
     d = a[:3] * min(1.0, cap / max(float(np.linalg.norm(a[:3])), 1e-12))
-    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz)
-    rot = rot if free_rotation else np.zeros(3)
-    width = 0.0 if a[6] > 0 else GRIPPER_OPEN_M
-    return np.r_[target[:3] + d, wrap_angle(target[3:] + rot)], width
+    rot = np.clip(a[3:6], -max_rot_speed / rate_hz, max_rot_speed / rate_hz) * free_rotation
+    return np.r_[target[:3] + d, wrap_angle(target[3:] + rot)], 0.0 if a[6] > 0 else GRIPPER_OPEN_M
 
 
 @dataclass
@@ -1125,8 +1112,7 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
     would leave the path to the arm's planner, unchecked against the box and the keep-out."""
     goal = ready_pose_b(cfg)
     if limit_target(goal, goal, None, arm.limits)[1]:  # (the keep-out raises)
-        raise PiperError(f"the ready fingertip {np.round(goal[:3], 3).tolist()} m (base) is "
-                         "outside the box")
+        raise PiperError(f"the ready point {np.round(goal[:3], 3).tolist()} m is outside the box")
     arm.enable()
     arm.enter_can_control(cfg.speed_pct)
     target, deadline = arm.tip(), time.monotonic() + timeout_s
@@ -1137,8 +1123,7 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
         if np.abs(delta).max() < 1e-9 and (arm.dry_run or there):
             break
         if time.monotonic() > deadline:
-            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s "
-                             f"(fingertip at {np.round(arm.tip()[:3], 3).tolist()} m)")
+            raise PiperError(f"the arm did not reach the ready pose within {timeout_s} s")
         rot_speed = speed_m_s / max(arm.limits.tool_m, 0.05)
         target = step_target(target, [*delta, 0.0], 20.0, speed_m_s, rot_speed, True)[0]
         arm.move_to_pose(target, period_s=0.05)  # 20 Hz; once there, it feeds the watchdog
@@ -1152,8 +1137,7 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cf
     the steps done; any exit (the end, an error, Ctrl-C) holds the arm; it stays enabled."""
     origin, yaw, size = np.asarray(cfg.world_origin_m), cfg.world_yaw_rad, int(policy.image_size)
     if not arm.dry_run and not at_pose(arm, ready_pose_b(cfg)):
-        raise PiperError(f"the fingertip {np.round(arm.tip()[:3], 3).tolist()} m is not at the "
-                         "ready pose: run `python piper.py ready` (same flags) first")
+        raise PiperError("the arm is not at the ready pose: run `python piper.py ready` first")
     arm.enable()
     arm.enter_can_control(cfg.speed_pct)
     target_w = base_to_world(arm.tip(), yaw, origin)  # the held target starts at the measured pose
@@ -1175,10 +1159,7 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cf
                 clip = f" (last: {arm.last_clip})" if arm.clipped else ""
                 echo(f"step {step:5d}  tip {np.round(sent[:3] * 1e3, 1).tolist()} mm  gripper "
                      f"{width * 1e3:.0f} mm  clipped {arm.clipped}{clip}")
-            next_t += period
-            if time.monotonic() - next_t > period:  # slower than the rate: do not catch up
-                log.warning("piper: step %d is late; the policy is slower than --rate", step)
-                next_t = time.monotonic()
+            next_t = max(next_t + period, time.monotonic() - period)  # late: do not catch up
             time.sleep(max(0.0, next_t - time.monotonic()))
     finally:
         arm.stop()
@@ -1208,12 +1189,10 @@ def limits_and_config(args) -> tuple[SafetyLimits, RunConfig | None]:
     if args.command == "status":
         return SafetyLimits(tool_m=args.tool_m), None
     if not (args.sim or args.dry_run or args.workspace):
-        raise PiperError("a real run needs --workspace XMIN XMAX YMIN YMAX ZMIN ZMAX: the box the "
-                         "fingertip must stay in, base frame, m (README: Real arm)")
+        raise PiperError("a real run needs --workspace XMIN XMAX YMIN YMAX ZMIN ZMAX (base, m)")
     box = args.workspace or SIM_BOX_B
     if box[4] < args.table_z:
-        raise PiperError(f"--workspace ZMIN {box[4]} m reaches below the table plane --table-z "
-                         f"{args.table_z} m")
+        raise PiperError(f"--workspace ZMIN {box[4]} is below the table plane (--table-z)")
     limits = SafetyLimits(box[0::2], box[1::2], tool_m=args.tool_m, keepout_m=args.keepout_m,
                           joint_jump_rad=math.radians(args.joint_jump_deg),
                           policy_timeout_s=args.policy_timeout,
@@ -1272,15 +1251,12 @@ def cmd_run(args) -> int:
     trained_hz = getattr(policy, "control_hz", 20)
     rate = float(trained_hz if args.rate is None else args.rate)
     if not 0 < rate <= 50:
-        raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (the policy was trained at "
-                         f"{trained_hz} Hz)")
+        raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (trained: {trained_hz} Hz)")
     cams = []
     for flag, src in (("--third-cam", args.third_cam), ("--wrist-cam", args.wrist_cam)):
         if src is None and not (args.sim or args.dry_run):
-            raise PiperError(f"a real run needs {flag} (an index or /dev/v4l/by-id/... path; "
-                             "`v4l2-ctl --list-devices`)")
-        cams.append(BlankCamera() if src in (None, "blank") else
-                    OpenCVCamera(src, args.cam_width, args.cam_height, args.cam_format))
+            raise PiperError(f"a real run needs {flag} (`v4l2-ctl --list-devices`)")
+        cams.append(Camera(src, args.cam_width, args.cam_height, args.cam_format))
 
     def body(arm, cfg):
         cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed = rate, args.max_speed, args.max_rot_speed
@@ -1306,9 +1282,8 @@ def cmd_estop(args) -> int:
     transport, sim = open_bus(args)
     try:
         transport.send(encode_estop())
-        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly "
-              "(damped, not holding): support it. Only a reset (0x150 02, the arm drops) or a "
-              "power cycle clears it.")
+        print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly, "
+              "support it (README: Stopping).")
     finally:
         transport.close()
         if sim:

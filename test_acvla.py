@@ -1898,7 +1898,7 @@ def _piper_run(action, steps=10, cfg=None, limits=None, **sim_kw):
     policy = _PiperPolicy(action)
     with _piper_sim_arm(limits=limits, enable=False, **sim_kw) as (bus, sim, arm, _):
         try:
-            done = piper.run_policy(arm, policy, "pick up the cup", piper.BlankCamera(), piper.BlankCamera(),
+            done = piper.run_policy(arm, policy, "pick up the cup", piper.Camera(None), piper.Camera(None),
                                     cfg or piper.RunConfig(speed_pct=100), max_steps=steps, echo=lambda *a: None)
         except piper.PiperError as e:
             done = e
@@ -1978,7 +1978,7 @@ def test_piper_guard_stale_feed_during_a_run_holds():
     with _piper_sim_arm(enable=False, limits=piper.SafetyLimits(feedback_timeout_s=0.2)) as (bus, sim, arm, _):
         threading.Timer(0.3, lambda: setattr(sim, "mute", True)).start()
         with pytest.raises(piper.SafetyError, match="stale"):
-            piper.run_policy(arm, policy, "", piper.BlankCamera(), piper.BlankCamera(), piper.RunConfig(),
+            piper.run_policy(arm, policy, "", piper.Camera(None), piper.Camera(None), piper.RunConfig(),
                              echo=lambda *a: None)
         assert arm.hold_reason  # held, whichever of the check or the watchdog saw it first
 
