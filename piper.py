@@ -741,8 +741,10 @@ def _ctrl_c_deferred():
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-        if caught:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+        if caught and callable(previous):  # Python's own handler raises KeyboardInterrupt
+            previous(signal.SIGINT, None)
+        elif caught and previous != signal.SIG_IGN:
             raise KeyboardInterrupt
 
 
