@@ -1161,7 +1161,7 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cf
                 clip = f" (last: {arm.last_clip})" if arm.clipped else ""
                 echo(f"step {step:5d}  tip {np.round(sent[:3] * 1e3, 1).tolist()} mm  gripper "
                      f"{width * 1e3:.0f} mm  clipped {arm.clipped}{clip}")
-            next_t = max(next_t + period, time.monotonic() - period)  # late: do not catch up
+            next_t = max(next_t + period, time.monotonic())  # late: do not catch up
             time.sleep(max(0.0, next_t - time.monotonic()))
     finally:
         arm.stop()
