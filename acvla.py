@@ -252,8 +252,9 @@ class TrainConfig:
                     horizon=self.horizon, proprio=self.proprio)
 
 
-TINY = dict(demos="data/demos_tiny", demos_per_task=6, image_size=32, steps=600, warmup=50,
-            ema=0.99, horizon=4, out="runs/tiny", log_every=50, ckpt_every=300, tiny=True)
+TINY = dict(demos="data/demos_tiny", demos_per_task=6, image_size=32, steps=1200, lr=1e-3,
+            warmup=50, ema=0.99, horizon=4, out="runs/tiny", log_every=100, ckpt_every=600,
+            tiny=True)
 # ==============================================================================================
 # Decomposer (sec. 3.2.1): instruction -> ordered sub-task instructions
 # ==============================================================================================
@@ -2119,6 +2120,8 @@ def print_results(name: str, res: dict, path: Path) -> None:
     means = "".join(f", {k} {100 * res[k]:.1f}" for k in ("in_d", "ood") if res[k] is not None)
     print(f"(success %, {res['episodes_per_seed']} episodes per task x {len(res['seeds'])} "
           f"seed(s){means}; written to {path})")
+    print("grasped the named object (%, README): " + ", ".join(
+        f"{k} {100 * v['grasped']:.0f}" for k, v in res["suites"].items()))
 
 
 def evaluate_policy(policy: Policy, suites, episodes: int, seeds, **extra) -> dict:

@@ -898,7 +898,7 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
     t0, n_done = time.time(), 0
     n_total = sum(len(TASKS[s]) for s in suites) * episodes * len(seeds)
     for suite in suites:
-        per_seed, per_task, failures, per_episode = [], {}, {}, {}
+        per_seed, per_task, failures, per_episode, grasped = [], {}, {}, {}, []
         for seed in seeds:
             wins = []
             for task in TASKS[suite]:
@@ -909,6 +909,7 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
                     if why != "success":
                         failures[why] = failures.get(why, 0) + 1
                 ok = [o == "success" for o, _ in outcomes]
+                grasped += [k > 0 or o not in ("no grasp", "wrong object") for o, k in outcomes]
                 per_task.setdefault(task.id, []).extend(ok)
                 wins += ok
                 n_done += len(ok)
@@ -916,10 +917,12 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
         rate = float(np.mean(per_seed))
         res["suites"][suite] = {"success": rate, "per_seed": per_seed, "chance": chance_level(suite),
                                 "per_task": {k: float(np.mean(v)) for k, v in per_task.items()},
-                                "failures": failures, "outcomes": per_episode}
+                                "failures": failures, "outcomes": per_episode,
+                                "grasped": float(np.mean(grasped))}
         el = time.time() - t0
         why = ", ".join(f"{k} {v}" for k, v in failures.items())
-        log(f"  {suite:12s} {100 * rate:5.1f}%  (chance {100 * chance_level(suite):.0f}%)   "
+        log(f"  {suite:12s} {100 * rate:5.1f}%  (chance {100 * chance_level(suite):.0f}%, "
+            f"grasped the named object {100 * np.mean(grasped):.0f}%)  "
             f"[{n_done}/{n_total} episodes, {el:.0f}s, ETA {el / n_done * (n_total - n_done):.0f}s]"
             + (f"  failures: {why}" if why else ""))
     s = res["suites"]
