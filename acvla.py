@@ -36,6 +36,8 @@ Conventions (the demo format of sim_tasks.save_demo):
 from __future__ import annotations
 
 import argparse
+import base64
+import html
 import http.client
 import inspect
 import json
@@ -2475,6 +2477,7 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         summary["wall_s"] = round(time.time() - t0)
         write_atomic(results / f"{name}.json", json.dumps(summary, indent=1))
         write_atomic(results / f"{name}.md", format_ablation(summary) + "\n")
+        write_atomic(results / f"{name}.svg", picture_ablation(summary))
 
     per_row: dict[str, list[dict]] = {}
     for i, (seed, row) in enumerate((s, r) for s in seeds for r in rows):
@@ -2620,6 +2623,210 @@ def profile_evaluation(policy: Policy, suites, episodes: int) -> dict[str, float
             "success": res["avg"]}
 
 
+# ---- Pictures: README's figures as SVG (text), camera frames embedded as PNG ----------------
+PHASE_COLOURS = {"pick": "#4c78a8", "place": "#e45756", "release": "#f2a541", "other": "#9d9d9d",
+                 "open": "#4c78a8", "closed": "#e45756", "gripper": "#555555"}
+
+
+def svg_document(width: int, height: int, body: list[str]) -> str:
+    """An SVG page of width x height px on white, 11 px sans-serif text."""
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+            f'viewBox="0 0 {width} {height}" font-family="sans-serif" font-size="11">\n'
+            f'<rect width="{width}" height="{height}" fill="white"/>\n' + "\n".join(body)
+            + "\n</svg>\n")
+
+
+def svg_text(x: float, y: float, text: str, **style) -> str:
+    attrs = "".join(f' {k.replace("_", "-")}="{v}"' for k, v in style.items())
+    return f'<text x="{x:.1f}" y="{y:.1f}"{attrs}>{html.escape(str(text))}</text>'
+
+
+def svg_rect(x: float, y: float, w: float, h: float, fill: str, **style) -> str:
+    attrs = "".join(f' {k.replace("_", "-")}="{v}"' for k, v in style.items())
+    return f'<rect x="{x:.1f}" y="{y:.1f}" width="{w:.1f}" height="{h:.1f}" fill="{fill}"{attrs}/>'
+
+
+def svg_image(x: float, y: float, size: float, image: np.ndarray) -> str:
+    """An (S, S, 3) uint8 frame drawn size x size px, its pixels kept sharp."""
+    data = base64.b64encode(sim_tasks.png_bytes(image)).decode()
+    return (f'<image x="{x}" y="{y}" width="{size}" height="{size}" '
+            f'href="data:image/png;base64,{data}" style="image-rendering:pixelated"/>')
+
+
+def picture_scenes(image_size: int = 128, size: int = 128) -> str:
+    """Every suite's scene at the start of its first task's first evaluation episode, from both
+    cameras, with the task's instruction."""
+    body = [svg_text(8, 14, "third-person camera", font_weight="bold"),
+            svg_text(size + 16, 14, "wrist camera", font_weight="bold")]
+    for row, suite in enumerate(sim_tasks.SUITES):
+        task, y = sim_tasks.TASKS[suite][0], 22 + row * (size + 8)
+        env = sim_tasks.TaskEnv(task, image_size)
+        obs = env.reset(sim_tasks.eval_episode_seeds(task, 1)[0])
+        env.close()
+        body += [svg_image(8, y, size, obs["third"]), svg_image(size + 16, y, size, obs["wrist"]),
+                 svg_text(2 * size + 28, y + 16, f"suite {suite}", font_weight="bold"),
+                 svg_text(2 * size + 28, y + 32, f'"{task.instruction}"')]
+    return svg_document(2 * size + 470, 30 + 6 * (size + 8), body)
+
+
+def label_runs(labels: list) -> list[tuple[int, int, object]]:
+    """[a, a, b, b, b] -> [(0, 2, a), (2, 5, b)]: the runs of equal labels, end exclusive."""
+    starts = [t for t in range(len(labels)) if t == 0 or labels[t] != labels[t - 1]]
+    return [(s, e, labels[s]) for s, e in zip(starts, starts[1:] + [len(labels)])]
+
+
+def picture_timeline(al: Alignment, eps: float, title: str, truth=None) -> str:
+    """timeline() as a picture: D(A_t) against eps (log scale), then bands for the gripper, the
+    aligner's phases and the ground-truth sub-tasks, and a line at every cut."""
+    T, x0, W = len(al.closed), 90, 700
+    top = math.log10(max(float(al.disp.max()), eps) * 2)
+
+    def sx(t):
+        return x0 + W * t / T
+
+    def sy(d):                                 # D from 1e-4 m/step (bottom) to 2 x max (top)
+        return 150 - 120 * (math.log10(max(d, 1e-4)) + 4) / (top + 4)
+
+    bands = [("gripper", ["gripper" if c else None for c in al.closed])]
+    if al.phase is not None:
+        bands.append(("phase", [STEP_PHASES[p] for p in al.phase]))
+    if truth is not None:
+        bands.append(("truth", ["pick" if i % 2 == 0 else "place" for i in truth]))
+    bottom = 165 + 18 * len(bands)
+    pts = " ".join(f"{sx(t):.1f},{sy(d):.1f}" for t, d in enumerate(al.disp))
+    body = [svg_text(x0, 16, title, font_weight="bold"),
+            f'<polyline points="{pts}" fill="none" stroke="black"/>',
+            f'<line x1="{x0}" x2="{x0 + W}" y1="{sy(eps):.1f}" y2="{sy(eps):.1f}" '
+            f'stroke="#e45756" stroke-dasharray="4 3"/>',
+            svg_text(x0 - 6, sy(eps) + 4, f"eps {1e3 * eps:.2g} mm", text_anchor="end"),
+            svg_text(x0 - 6, 40, "D(A_t)", text_anchor="end"),
+            svg_text(x0 - 6, 52, "(log)", text_anchor="end")]
+    for i, (name, labels) in enumerate(bands):
+        body.append(svg_text(x0 - 6, 175 + 18 * i, name, text_anchor="end"))
+        body += [svg_rect(sx(s), 165 + 18 * i, sx(e) - sx(s), 12, PHASE_COLOURS[lab])
+                 for s, e, lab in label_runs(labels) if lab is not None]
+    used = {s.start for s in al.segments[1:]}
+    for c in al.cuts:
+        dash = "" if c.step in used else ' stroke-dasharray="2 3"'
+        body.append(f'<line x1="{sx(c.step):.1f}" x2="{sx(c.step):.1f}" y1="28" y2="{bottom}" '
+                    f'stroke="#333"{dash}/>')
+    body += [svg_text(sx(t), bottom + 14, t, text_anchor="middle") for t in range(0, T, 20)]
+    body += [svg_text(x0, bottom + 32, "gripper: dark = closed; phase and truth: blue pick, red "
+                      "place (the wrist-masked steps), orange release;"),
+             svg_text(x0, bottom + 46, "solid line: a cut the segments use, dashed: a cut found "
+                      "but unused; ticks: steps at 20 Hz")]
+    return svg_document(x0 + W + 20, bottom + 56, body)
+
+
+def picture_ablation(summary: dict) -> str:
+    """Table 2 as grouped bars: success % per row and suite group, whiskers the 95% intervals."""
+    groups = (("in_d", "In-D", "#4c78a8"), ("spatial_ood", "Spatial-OOD", "#f2a541"),
+              ("goal_ood", "Goal-OOD", "#e45756"), ("ood", "OOD mean", "#54a24b"))
+    rows, bw, gap, x0 = list(summary["rows"].items()), 18, 30, 50
+    width = x0 + len(rows) * (len(groups) * bw + gap) + 10
+
+    def sy(p):                                 # a success rate in [0, 1] -> y
+        return 240 - 190 * p
+
+    seeds = ", ".join(map(str, summary["seeds"]))
+    body = [svg_text(x0, 16, f"Table 2: success % (seeds {seeds}, {summary['episodes']} episodes "
+                     f"per task and seed)", font_weight="bold")]
+    body += [svg_rect(x0 + i * 100, 24, 10, 10, c) for i, (_, _, c) in enumerate(groups)]
+    body += [svg_text(x0 + i * 100 + 14, 33, n) for i, (_, n, _) in enumerate(groups)]
+    body.append(svg_text(x0 + 400, 33, "| whiskers: 95% intervals"))
+    for p in (0, 0.25, 0.5, 0.75, 1):
+        body += [f'<line x1="{x0}" x2="{width - 10}" y1="{sy(p)}" y2="{sy(p)}" stroke="#ddd"/>',
+                 svg_text(x0 - 6, sy(p) + 4, f"{100 * p:.0f}", text_anchor="end")]
+    for i, (row, s) in enumerate(rows):
+        xr = x0 + gap / 2 + i * (len(groups) * bw + gap)
+        for j, (key, _, colour) in enumerate(groups):
+            m, (lo, hi), x = s[key]["mean"], s[key]["ci95"], xr + j * bw + bw / 2 - 1
+            body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour),
+                     f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="black"/>']
+        body.append(svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"))
+    return svg_document(width, 266, body)
+
+
+def record_rollout(policy: Policy, task_id: str, seed: int, after: int = 8) -> tuple[dict, str]:
+    """One episode of a policy in the demo format (frames, ee_pose, gripper, actions,
+    meta.instruction), so the aligner can cut it, and TaskEnv.outcome()'s name. It runs `after`
+    steps past the episode's end: a success ends at the release, which the debounce would drop."""
+    env = sim_tasks.TaskEnv(task_id, policy.image_size)
+    obs, keys, t_end = env.reset(seed), ("third", "wrist", "ee_pose", "gripper"), None
+    policy.reset([seed])
+    rec: dict[str, list] = {k: [] for k in (*keys, "actions")}
+    while t_end is None or len(rec["actions"]) < t_end + after:
+        action = policy.act(obs, env.task.instruction)
+        for k in keys:
+            rec[k].append(obs[k])
+        rec["actions"].append(action)
+        obs, _, done = env.step(action)
+        if done and t_end is None:
+            t_end, outcome = len(rec["actions"]), env.outcome()[0]
+    env.close()
+    return {**{k: np.stack(v) for k, v in rec.items()},
+            "meta": {"instruction": env.task.instruction}}, outcome
+
+
+def picture_filmstrip(episodes: list[tuple[str, dict, str]], eps: float, frames: int = 8,
+                      size: int = 80) -> str:
+    """Rollouts (title, record_rollout's demo, outcome) as rows of evenly spaced frames, the
+    third-person view above the wrist view, each with its step and the aligner's phase of the
+    rollout; a red frame marks the place phase, whose wrist view training hides (sec. 3.3)."""
+    body, row_h = [], 2 * size + 58
+    for r, (title, demo, outcome) in enumerate(episodes):
+        instruction, y = demo["meta"]["instruction"], 8 + r * row_h
+        al = align_demo(demo, RuleDecomposer().decompose(instruction), eps, AlignConfig())
+        closed = gripper_closed(demo, AlignConfig())
+        body += [svg_text(8, y + 10, f"{title} -> {outcome}", font_weight="bold"),
+                 svg_text(8, y + 24, f'"{instruction}"' + ("" if al.ok else
+                          "  (left out by the aligner; the labels show the gripper)"))]
+        for i, t in enumerate(np.linspace(0, len(closed) - 1, frames).round().astype(int)):
+            x = 8 + i * (size + 6)
+            phase = STEP_PHASES[al.phase[t]] if al.ok else ("closed" if closed[t] else "open")
+            body += [svg_image(x, y + 30, size, demo["third"][t]),
+                     svg_image(x, y + 32 + size, size, demo["wrist"][t]),
+                     svg_text(x, y + 44 + 2 * size, f"t={t} {phase}", fill=PHASE_COLOURS[phase])]
+            if phase == "place":
+                body.append(svg_rect(x + 1.5, y + 33.5 + size, size - 3, size - 3, "none",
+                                     stroke="#e45756", stroke_width=3))
+    body += [svg_text(8, 10 + len(episodes) * row_h, "top: third-person view, bottom: wrist "
+                      "view; red frame: the place phase, whose wrist view is hidden in training"),
+             svg_text(8, 24 + len(episodes) * row_h, "(at inference the policy always sees it); "
+                      "phase: the aligner's cut of the rollout itself (eps of the training demos)")]
+    return svg_document(8 + frames * (size + 6), 32 + len(episodes) * row_h, body)
+
+
+def cmd_pictures(args) -> int:
+    out, written = Path(args.out), []
+
+    def save(name, svg_text_):
+        write_atomic(out / name, svg_text_)
+        written.append(str(out / name))
+
+    demos = sim_tasks.load_demo_dir(args.demos)
+    check(0 <= args.show < len(demos), f"--show {args.show}", f"a demo index 0..{len(demos) - 1}")
+    alignments, fit = align_demos(demos, decompose_demos(demos, RuleDecomposer()), AlignConfig())
+    save("scenes.svg", picture_scenes(args.image_size))
+    d = demos[args.show]
+    save("timeline.svg", picture_timeline(alignments[args.show], fit.eps, f"demo {args.show}: "
+                                          f'"{d["meta"]["instruction"]}"', d.get("subtask")))
+    if args.ablation:
+        save("ablation.svg", picture_ablation(json.loads(Path(args.ablation).read_text())))
+    if args.ckpt:
+        policy, strip = load_policy(args.ckpt, pick_device(args.device)), []
+        for task_id, want_success in ((args.ind_task, True), (args.ood_task, False)):
+            task = sim_tasks.get_task(task_id)
+            for seed in sim_tasks.eval_episode_seeds(task, args.tries):
+                demo, outcome = record_rollout(policy, task_id, seed)
+                if outcome == "success" or not want_success:
+                    break
+            strip.append((f"{task.suite} (episode seed {seed})", demo, outcome))
+        save("filmstrip.svg", picture_filmstrip(strip, fit.eps))
+    print("wrote " + ", ".join(written))
+    return 0
+
+
 def cmd_ablate(args) -> int:
     base = config_from_args(TrainConfig, args, **(TINY if args.tiny else {}))
     root = args.root or ("runs/ablation_tiny" if args.tiny else "runs/ablation")
@@ -2684,7 +2891,7 @@ def cmd_bench(args) -> int:
 
 
 def add_experiment_commands(sub) -> None:
-    """The appendix's subcommands: ablate, probe, swap, bench."""
+    """The appendix's subcommands: ablate, probe, swap, pictures, bench."""
     q = sub.add_parser("ablate", help="paper Tables 2-3 and Figure 5: train and evaluate every "
                        "recipe row with the same data, steps and episodes (resumable)")
     q.add_argument("--tiny", action="store_true", help="tiny rows, a smoke run of the whole table")
@@ -2722,6 +2929,20 @@ def add_experiment_commands(sub) -> None:
     q.add_argument("--out", default=None, help="write the outcome counts as JSON")
     q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
     q.set_defaults(func=cmd_swap)
+
+    q = sub.add_parser("pictures", help="README's figures as SVG: every scene from both cameras, "
+                       "a demo's timeline, the ablation's bars, rollouts of a checkpoint")
+    q.add_argument("--out", default="assets", help="folder of the .svg files")
+    q.add_argument("--demos", default="data/demos", help="demos for the timeline and the eps fit")
+    q.add_argument("--show", type=int, default=0, help="demo index of the timeline")
+    q.add_argument("--image-size", type=int, default=128, help="px of the scene renders")
+    q.add_argument("--ablation", default=None, help="an ablation.json to draw as bars")
+    q.add_argument("--ckpt", default=None, help="a checkpoint whose rollouts make the filmstrip")
+    q.add_argument("--ind-task", default="spatial/0", help="In-D task of the filmstrip")
+    q.add_argument("--ood-task", default="goal_ood/0", help="OOD task of the filmstrip")
+    q.add_argument("--tries", type=int, default=10, help="In-D episodes tried for a success")
+    q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
+    q.set_defaults(func=cmd_pictures)
 
     q = sub.add_parser("bench", help="ms per action chunk and training samples/s")
     q.add_argument("--tiny", action="store_true", help="the tiny model")

@@ -986,15 +986,19 @@ def swap_test(policy: BatchPolicy, suites=OOD_SUITES, episodes: int = 10, swap_a
 # ----------------------------------------------------------------------------------------------
 # Pictures and benchmark
 # ----------------------------------------------------------------------------------------------
-def write_png(path: str | Path, image: np.ndarray) -> None:
-    """An (H, W, 3) uint8 image as PNG, with the standard library only."""
+def png_bytes(image: np.ndarray) -> bytes:
+    """An (H, W, 3) uint8 image as PNG bytes, with the standard library only."""
     h, w, _ = image.shape
     raw = b"".join(b"\x00" + image[y].tobytes() for y in range(h))
 
     def chunk(tag: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
-    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-                           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    Path(path).write_bytes(png_bytes(image))
 
 
 def render_task(task_id: str, out: str | Path, image_size: int = 128, seed: int = 0) -> None:

@@ -16,6 +16,7 @@ import threading
 import time
 import types
 import warnings
+import xml.etree.ElementTree as ET
 from dataclasses import replace
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -1391,6 +1392,16 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     assert set(summary["probe"]["raw"]) == {*acvla.PROBE_GROUPS, "chunks"}
     md = (tmp_path / "results" / "ablation_tiny.md").read_text()
     assert "| raw+sub+mask | x | x | x |" in md and "Table 3" in md
+    # every picture is a valid SVG: the Table 2 bars beside the JSON, then `pictures`
+    bars = ET.parse(tmp_path / "results" / "ablation_tiny.svg").getroot()
+    assert bars.tag.endswith("svg") and len(bars.findall(".//{*}rect")) >= 1 + 4 + 2 * 4
+    assert acvla.main(["pictures", "--out", str(tmp_path / "assets"), "--demos", str(_train_demos),
+                       "--image-size", "32", "--ablation", str(tmp_path / "results" / "ablation_tiny.json"),
+                       "--ckpt", str(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt"),
+                       "--tries", "1"]) == 0
+    frames = {n: len(ET.parse(tmp_path / "assets" / f"{n}.svg").getroot().findall(".//{*}image"))
+              for n in ("scenes", "timeline", "ablation", "filmstrip")}
+    assert frames == {"scenes": 12, "timeline": 0, "ablation": 0, "filmstrip": 2 * 2 * 8}
     ck = acvla.load_checkpoint(tmp_path / "runs" / "raw+sub+mask" / "seed0" / "checkpoint.pt")
     assert ck["train_config"]["sub_ratio"] == 0.5 and ck["train_config"]["mask"]
     logs.clear()                                             # second call: nothing is redone
