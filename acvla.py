@@ -2146,13 +2146,59 @@ def cmd_decompose(args) -> int:
     return 0
 
 
+def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(0, 1, 2),
+                 gripper: str = "action:6") -> list[dict]:
+    """A local LeRobot v3 dataset -> demo dicts for decompose_demos / align_demos, without images
+    (the aligner reads poses, the gripper and the instruction). Reads meta/info.json,
+    meta/tasks.parquet (task strings and their task_index) and data/*/*.parquet (a row per frame:
+    episode_index, frame_index, task_index, state and action vectors). ee_pose = state[:, xyz]
+    with zero rpy; the `gripper` column (action:N or state:N) becomes both actions[:, 6] (for
+    --gripper command: > 0 closed, LIBERO's sign) and the opening (--gripper opening)."""
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise ValueError("reading a LeRobot dataset needs pyarrow: pip install pyarrow") from None
+    root, where = Path(folder), f"--lerobot {folder}"
+    check((root / "meta" / "info.json").is_file(), where, "no meta/info.json: not a LeRobot folder")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    version = str(info.get("codebase_version"))
+    check(version.startswith("v3"), where, f"codebase_version {version}; this reads v3.x")
+    source, _, dim = gripper.partition(":")
+    key = {"action": "action", "state": state_key}.get(source)
+    check(key is not None and dim.isdigit(), f"--lerobot-gripper {gripper}", "e.g. action:6")
+    missing = [k for k in (state_key, "action") if k not in info.get("features", {})]
+    check(not missing, where, f"meta/info.json has no feature {', '.join(missing)}; name yours "
+          f"with --lerobot-state")
+    files = sorted((root / "data").glob("*/*.parquet"))
+    check(bool(files), where, "no data/*/*.parquet files")
+    rows = [r for f in files for r in pq.read_table(f, columns=[
+        "episode_index", "frame_index", "task_index", state_key, "action"]).to_pylist()]
+    tasks = {r["task_index"]: next(v for v in r.values() if isinstance(v, str))
+             for r in pq.read_table(root / "meta" / "tasks.parquet").to_pylist()}
+    demos = []
+    for e in sorted({r["episode_index"] for r in rows}):
+        ep = sorted((r for r in rows if r["episode_index"] == e), key=lambda r: r["frame_index"])
+        state = np.asarray([r[state_key] for r in ep], np.float64)           # (T, state dim)
+        g = np.asarray([r[key][int(dim)] for r in ep], np.float64)            # (T,)
+        actions = np.zeros((len(ep), 7))
+        actions[:, 6] = g
+        demos.append({"ee_pose": np.c_[state[:, list(xyz)], np.zeros((len(ep), 3))],
+                      "gripper": g, "actions": actions,
+                      "meta": {"instruction": tasks[ep[0]["task_index"]], "episode_index": e}})
+    return demos
+
+
 def cmd_align(args) -> int:
     cfg = config_from_args(AlignConfig, args)
-    demos = sim_tasks.load_demo_dir(args.demos)
-    check(bool(demos), f"--demos {args.demos}", "lists no demos")
+    source = args.lerobot or args.demos
+    check(bool(source), "align", "give --demos DIR or --lerobot DIR")
+    demos = (load_lerobot(args.lerobot, args.lerobot_state, parse_ints(args.lerobot_xyz,
+             "--lerobot-xyz"), args.lerobot_gripper) if args.lerobot else
+             sim_tasks.load_demo_dir(args.demos))
+    check(bool(demos), f"{source}", "holds no demos")
     subtasks = decompose_demos(demos, make_decomposer(args))
     alignments, fit = align_demos(demos, subtasks, cfg)
-    print(f"{len(demos)} demos from {args.demos}; H = {cfg.disp_horizon}, gripper = "
+    print(f"{len(demos)} demos from {source}; H = {cfg.disp_horizon}, gripper = "
           f"{cfg.gripper}, debounce {cfg.min_run} steps")
     print_alignment_report(demos, subtasks, alignments, fit, args.show)
     return 0
@@ -2219,7 +2265,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_decompose)
 
     q = sub.add_parser("align", help="cut demos into sub-task segments (eq. 2) and report")
-    q.add_argument("--demos", required=True, help="folder written by `python sim_tasks.py demos`")
+    q.add_argument("--demos", default=None, help="folder written by `python sim_tasks.py demos`")
+    q.add_argument("--lerobot", default=None, help="a local LeRobot v3 dataset folder instead")
+    q.add_argument("--lerobot-state", default="observation.state", help="its state feature")
+    q.add_argument("--lerobot-xyz", default="0,1,2", help="state dims of the end-effector xyz")
+    q.add_argument("--lerobot-gripper", default="action:6", help="the gripper column, action:N "
+                   "or state:N (a command: > 0 closed; an opening: --gripper opening)")
     add_config_flags(q, AlignConfig)
     q.add_argument("--show", type=int, default=None, help="demo index for the timeline")
     llm_flags(q)

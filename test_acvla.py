@@ -773,6 +773,54 @@ def _data_write_demo_dir(folder, demos):
     sim_tasks.write_index(folder, entries)
 
 
+def test_readme_use_it_on_your_data_runs(capsys):
+    import re
+    code = re.search(r"## Use it on your data.*?```python\n(.*?)```",
+                     (Path(__file__).parent / "README.md").read_text(), re.S).group(1)
+    exec(compile(code, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "('pick up the red cube', 0, 27), ('place it on the plate', 27, 60)" in out
+    assert "'actions': (32, 8, 7)" in out
+
+
+def _write_lerobot_v3(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
+    """A LeRobot v3 folder: meta/info.json, meta/tasks.parquet, one data parquet file."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    features = {k: {"dtype": "float32", "shape": [8]} for k in ("observation.state", "action")}
+    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v3.0", "fps": 20,
+                                                         "features": features}))
+    tasks = sorted({t for t, _, _ in episodes})
+    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "__index_level_0__": tasks}),
+                   root / "meta" / "tasks.parquet")
+    cols = {k: [] for k in ("episode_index", "frame_index", "task_index", "observation.state",
+                            "action")}
+    for e, (task, state, action) in enumerate(episodes):
+        for t in reversed(range(len(state))):              # rows out of order: sorted on read
+            for k, v in zip(cols, (e, t, tasks.index(task), state[t].tolist(), action[t].tolist())):
+                cols[k].append(v)
+    pq.write_table(pa.table(cols), root / "data" / "chunk-000" / "file-000.parquet")
+
+
+def test_data_align_reads_a_lerobot_v3_folder(tmp_path, capsys):
+    demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    T = len(demo["actions"])
+    state = np.c_[demo["ee_pose"][:, :3], np.zeros((T, 5))]               # (T, 8) xyz first
+    action = np.c_[np.zeros((T, 7)), demo["actions"][:, 6]]               # gripper at dim 7
+    instr = "pick up the red cube and place it on the plate"
+    _write_lerobot_v3(tmp_path / "ds", [(instr, state, action), (instr, state, action)])
+    demos = acvla.load_lerobot(tmp_path / "ds", gripper="action:7")
+    np.testing.assert_allclose(demos[0]["ee_pose"][:, :3], demo["ee_pose"][:, :3])
+    assert acvla.main(["align", "--lerobot", str(tmp_path / "ds"), "--lerobot-gripper", "action:7",
+                       "--eps", "1e-3"]) == 0
+    out = capsys.readouterr().out
+    assert "aligned 2 / 2 demos" in out and "place it on the plate" in out
+    assert acvla.main(["align", "--lerobot", str(tmp_path)]) == 2             # not a dataset
+    assert "no meta/info.json" in capsys.readouterr().err
+
+
 def test_data_cli_decompose_and_align(tmp_path):
     out = subprocess.run([sys.executable, "acvla.py", "decompose",
                           "put both the red cube and the blue cylinder in the tray"],
