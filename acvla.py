@@ -254,7 +254,7 @@ class TrainConfig:
                     horizon=self.horizon, proprio=self.proprio)
 
 
-TINY = dict(demos="data/demos_tiny", demos_per_task=6, image_size=32, steps=1200, lr=1e-3,
+TINY = dict(demos="data/demos_tiny", demos_per_task=4, image_size=32, steps=1200, lr=1e-3,
             warmup=50, ema=0.99, horizon=4, out="runs/tiny", log_every=100, ckpt_every=600,
             tiny=True)
 # ==============================================================================================
@@ -1703,6 +1703,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     check(demos[0]["third"].shape[1] == cfg.image_size, f"{folder}", f"holds "
           f"{demos[0]['third'].shape[1]} px demos, --image-size is {cfg.image_size}; use another "
           f"--demos folder")
+    tasks = {(t.id, t.instruction) for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES)}
+    found = {(d["meta"].get("task"), d["meta"].get("instruction")) for d in demos}
+    check(found == tasks, f"{folder}", f"holds demos of {len(found)} tasks, {len(found - tasks)} "
+          f"of them not among the {len(tasks)} the benchmark trains on (an older task table?); "
+          f"use another --demos folder")
     per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t in
                 {d["meta"].get("task") for d in demos}}
     check(set(per_task.values()) == {cfg.demos_per_task}, f"{folder}", f"holds "
@@ -2119,7 +2124,8 @@ def print_results(name: str, res: dict, path: Path) -> None:
         print(f"replacing the earlier {path}")
     write_atomic(path, json.dumps(res, indent=1))
     print(sim_tasks.format_table({name: res}))
-    means = "".join(f", {k} {100 * res[k]:.1f}" for k in ("in_d", "ood") if res[k] is not None)
+    means = "".join(f", {k} {100 * res[k]:.1f}" for k in ("in_d", "val", "ood")
+                    if res.get(k) is not None)
     print(f"(success %, {res['episodes_per_seed']} episodes per task x {len(res['seeds'])} "
           f"seed(s){means}; written to {path})")
     print("grasped the named object (%, README): " + ", ".join(
@@ -2220,7 +2226,8 @@ def cmd_train(args) -> int:
         return 0
     episodes = args.eval_episodes or (2 if cfg.tiny else 10)
     print(f"evaluating {ckpt} ({episodes} episodes per task) ...")
-    res = evaluate_policy(load_policy(ckpt, pick_device(cfg.device)), sim_tasks.SUITES, episodes,
+    suites = sim_tasks.TRAIN_SUITES + sim_tasks.VAL_SUITES     # the test suites: `eval`, once
+    res = evaluate_policy(load_policy(ckpt, pick_device(cfg.device)), suites, episodes,
                           (0,), ckpt=str(ckpt))
     print_results(Path(cfg.out).name, res, Path(cfg.out) / "eval.json")
     print(f"total {time.time() - t0:.0f}s")
@@ -2290,7 +2297,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--ckpt", required=True, help="a checkpoint.pt written by train")
     q.add_argument("--episodes", type=int, default=10, help="episodes per task and seed")
     q.add_argument("--seeds", default="0", help="comma list of evaluation seeds")
-    q.add_argument("--suites", default="all", help="comma list of suites, or all / train / ood")
+    q.add_argument("--suites", default="train,val", help="comma list of suites, or all / train / "
+                   "val / ood (ood: the test suites, once per final model)")
     q.add_argument("--views", default="both", choices=VIEWS, help="blank a camera (Table 3)")
     q.add_argument("--mask-at-inference", action="store_true", help="hide the wrist view always")
     q.add_argument("--no-ema", action="store_true", help="raw weights instead of the EMA")
@@ -2375,7 +2383,8 @@ def summarise_row(per_seed: list[dict]) -> dict:
     """evaluate() results of one row, one per seed -> means, per-seed values, 95% intervals."""
     out = {}
     for key, suites in (("in_d", sim_tasks.TRAIN_SUITES), ("spatial_ood", ("spatial_ood",)),
-                        ("goal_ood", ("goal_ood",)), ("ood", sim_tasks.OOD_SUITES)):
+                        ("goal_ood", ("goal_ood",)), ("ood", sim_tasks.OOD_SUITES),
+                        ("val", sim_tasks.VAL_SUITES)):
         vals = [float(np.mean([r["suites"][s]["success"] for s in suites])) for r in per_seed]
         n = per_seed[0]["episodes_per_seed"] * sum(len(sim_tasks.TASKS[s]) for s in suites)
         out[key] = {"mean": float(np.mean(vals)), "per_seed": vals, "ci95": interval95(vals, n)}
@@ -2479,14 +2488,15 @@ def format_ablation(summary: dict) -> str:
 
     lines = ["Table 2 (success %, mean [95% interval]; seeds " + ", ".join(map(str, summary["seeds"]))
              + f"; {summary['episodes']} episodes per task and seed)", "",
-             "| Row | Raw | Sub | Mask | In-D | Spatial-OOD | Goal-OOD | OOD mean | per seed In-D / OOD |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| Row | Raw | Sub | Mask | In-D | Val | Spatial-OOD | Goal-OOD | OOD mean | "
+             "per seed In-D / OOD |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row, s in summary["rows"].items():
         o = ABLATION_ROWS[row]
         marks = ["x" if b else "" for b in (o["sub_ratio"] < 1, o["sub_ratio"] > 0, o["mask"])]
         per = "; ".join(f"{100 * i:.0f} / {100 * d:.0f}"
                         for i, d in zip(s["in_d"]["per_seed"], s["ood"]["per_seed"]))
-        lines.append(f"| {row} | {' | '.join(marks)} | {cell(s['in_d'])} | "
+        val = cell(s["val"]) if "val" in s else "-"         # older results have no val split
+        lines.append(f"| {row} | {' | '.join(marks)} | {cell(s['in_d'])} | {val} | "
                      f"{cell(s['spatial_ood'])} | {cell(s['goal_ood'])} | {cell(s['ood'])} | {per} |")
     if summary["claims"]:
         lines += ["", "Paper claims, as measured here:", ""]
@@ -2717,7 +2727,7 @@ def picture_scenes(image_size: int = 128, size: int = 128) -> str:
         body += [svg_image(8, y, size, obs["third"]), svg_image(size + 16, y, size, obs["wrist"]),
                  svg_text(2 * size + 28, y + 16, f"suite {suite}", font_weight="bold"),
                  svg_text(2 * size + 28, y + 32, f'"{task.instruction}"')]
-    return svg_document(2 * size + 470, 30 + 6 * (size + 8), body)
+    return svg_document(2 * size + 470, 30 + len(sim_tasks.SUITES) * (size + 8), body)
 
 
 def label_runs(labels: list) -> list[tuple[int, int, object]]:
@@ -2771,9 +2781,10 @@ def picture_timeline(al: Alignment, eps: float, title: str, truth=None) -> str:
 
 def picture_ablation(summary: dict) -> str:
     """Table 2 as grouped bars: success % per row and suite group, whiskers the 95% intervals."""
-    groups = (("in_d", "In-D", "#4c78a8"), ("spatial_ood", "Spatial-OOD", "#f2a541"),
-              ("goal_ood", "Goal-OOD", "#e45756"), ("ood", "OOD mean", "#54a24b"))
     rows, bw, gap, x0 = list(summary["rows"].items()), 18, 30, 50
+    groups = [g for g in (("in_d", "In-D", "#4c78a8"), ("val", "Val", "#b279a2"),
+                          ("spatial_ood", "Spatial-OOD", "#f2a541"), ("goal_ood", "Goal-OOD",
+                          "#e45756"), ("ood", "OOD mean", "#54a24b")) if g[0] in rows[0][1]]
     width = x0 + len(rows) * (len(groups) * bw + gap) + 10
 
     def sy(p):                                 # a success rate in [0, 1] -> y
@@ -2782,9 +2793,9 @@ def picture_ablation(summary: dict) -> str:
     seeds = ", ".join(map(str, summary["seeds"]))
     body = [svg_text(x0, 16, f"Table 2: success % (seeds {seeds}, {summary['episodes']} episodes "
                      f"per task and seed)", font_weight="bold")]
-    body += [svg_rect(x0 + i * 100, 24, 10, 10, c) for i, (_, _, c) in enumerate(groups)]
-    body += [svg_text(x0 + i * 100 + 14, 33, n) for i, (_, n, _) in enumerate(groups)]
-    body.append(svg_text(x0 + 400, 33, "| whiskers: 95% intervals"))
+    body += [svg_rect(x0 + i * 90, 24, 10, 10, c) for i, (_, _, c) in enumerate(groups)]
+    body += [svg_text(x0 + i * 90 + 14, 33, n) for i, (_, n, _) in enumerate(groups)]
+    body.append(svg_text(x0 + 90 * len(groups), 33, "| whiskers: 95% intervals"))
     for p in (0, 0.25, 0.5, 0.75, 1):
         body += [f'<line x1="{x0}" x2="{width - 10}" y1="{sy(p)}" y2="{sy(p)}" stroke="#ddd"/>',
                  svg_text(x0 - 6, sy(p) + 4, f"{100 * p:.0f}", text_anchor="end")]

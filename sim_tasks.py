@@ -94,7 +94,7 @@ OUTCOMES = ("success", "no grasp", "wrong object", "wrong receptacle", "still he
 DEMO_ACTION_NOISE = 0.006  # m, std of the expert's executed-motion perturbation in demos (run_expert)
 NOISE_FADE = 0.03         # m from a waypoint over which that perturbation fades to zero
 LIFTED = 0.03             # m above its resting height: the object counts as picked up
-SHELF_HALF = (0.045, 0.045, 0.02)   # the wooden shelf: a landmark objects can stand on
+SHELF_HALF = (0.045, 0.045, 0.01)   # the wooden shelf: a landmark low enough to carry over
 
 
 @dataclass(frozen=True)
@@ -118,20 +118,26 @@ def _rec(name, xy):
 
 # The scenes: one fixed layout per suite family, as in LIBERO. The front camera looks along +y.
 SCENES = {
-    # Three identical red cubes told apart only by where they stand (LIBERO-Spatial).
+    # Four identical red cubes told apart only by where they stand (LIBERO-Spatial); receptacles
+    # in two columns, each pair with a cube between them (the fingers close along x, never
+    # towards a wall).
     "spatial": (
-        Item("shelf", "shelf", (-0.1, 0.07), phrase="the wooden shelf"),
-        _obj("cube_on_shelf", (-0.1, 0.07), "red", "cube", "the red cube on the wooden shelf"),
-        _obj("cube_front", (-0.1, -0.06), "red", "cube", "the red cube in front of the wooden shelf"),
-        _obj("cube_between", (0.09, 0.0), "red", "cube", "the red cube between the plate and the bowl"),
-        _rec("plate", (0.09, 0.085)), _rec("bowl", (0.09, -0.085)),
+        Item("shelf", "shelf", (0.0, 0.12), phrase="the wooden shelf"),
+        _obj("cube_on_shelf", (0.0, 0.12), "red", "cube", "the red cube on the wooden shelf"),
+        _obj("cube_front", (0.0, 0.0), "red", "cube", "the red cube in front of the wooden shelf"),
+        _obj("cube_left", (-0.13, 0.0575), "red", "cube", "the red cube between the plate and the bowl"),
+        _obj("cube_right", (0.13, 0.055), "red", "cube", "the red cube between the tray and the basket"),
+        _rec("plate", (-0.13, 0.16)), _rec("bowl", (-0.13, -0.045)),
+        _rec("tray", (0.13, 0.16)), _rec("basket", (0.13, -0.05)),
     ),
-    # Distinct objects in front, receptacles behind (LIBERO-Goal).
+    # Distinct objects in a column, receptacles in two columns beside it (LIBERO-Goal).
     "goal": (
-        _obj("red_cube", (-0.11, -0.07), "red", "cube"),
-        _obj("blue_cylinder", (0.0, -0.07), "blue", "cylinder"),
-        _obj("green_block", (0.11, -0.07), "green", "block"),
-        _rec("plate", (-0.11, 0.07)), _rec("bowl", (0.0, 0.07)), _rec("tray", (0.11, 0.07)),
+        _obj("red_cube", (0.0, -0.07), "red", "cube"),
+        _obj("blue_cylinder", (0.0, 0.01), "blue", "cylinder"),
+        _obj("green_block", (0.0, 0.09), "green", "block"),
+        _obj("yellow_cube", (0.0, 0.17), "yellow", "cube"),
+        _rec("plate", (-0.13, -0.03)), _rec("bowl", (-0.13, 0.15)),
+        _rec("tray", (0.13, -0.04)), _rec("basket", (0.13, 0.15)),
     ),
     # Several objects, one basket (LIBERO-Object).
     "object": (
@@ -210,24 +216,40 @@ def _suite(suite, scene, combos, style):
     return tuple(_pick_place(suite, i, scene, o, r, style) for i, (o, r) in enumerate(combos))
 
 
-# In-distribution: each start location / object goes to exactly one receptacle.
-# OOD: the same sub-tasks recombined; no (pick, place) pair of an OOD task is ever trained.
+# Each scene's (start, receptacle) pairs split four ways. Training: every start and every
+# receptacle occurs, some starts go to two receptacles and some receptacles are reached from two
+# starts (as in LIBERO). Validation: every choice of method, model or recipe is made on these.
+# Test (the OOD suites): evaluated once per final model. HELD_OUT: never trained or evaluated
+# here, kept back to check final figures on. A test checks the split from this table.
+SPLITS = {
+    "spatial": {"train": [("cube_on_shelf", "plate"), ("cube_front", "bowl"), ("cube_left", "tray"),
+                          ("cube_right", "basket"), ("cube_on_shelf", "tray"), ("cube_front", "basket")],
+                "val": [("cube_on_shelf", "bowl"), ("cube_front", "tray"), ("cube_left", "basket"),
+                        ("cube_right", "plate")],
+                "ood": [("cube_on_shelf", "basket"), ("cube_front", "plate"), ("cube_left", "bowl"),
+                        ("cube_right", "tray")]},
+    "goal": {"train": [("red_cube", "bowl"), ("blue_cylinder", "tray"), ("green_block", "plate"),
+                       ("yellow_cube", "basket"), ("red_cube", "plate"), ("blue_cylinder", "basket")],
+             "val": [("blue_cylinder", "plate"), ("green_block", "tray"), ("yellow_cube", "bowl"),
+                     ("red_cube", "basket")],
+             "ood": [("red_cube", "tray"), ("blue_cylinder", "bowl"), ("green_block", "basket"),
+                     ("yellow_cube", "plate")]},
+}
+HELD_OUT = {"spatial": [("cube_left", "plate"), ("cube_right", "bowl")],
+            "goal": [("green_block", "bowl"), ("yellow_cube", "tray")]}
+STYLE = {"spatial": "pick", "goal": "put"}   # how each scene's instructions are phrased
 TASKS: dict[str, tuple[Task, ...]] = {
-    "spatial": _suite("spatial", "spatial", [("cube_on_shelf", "plate"), ("cube_front", "bowl"),
-                                             ("cube_between", "plate")], "pick"),
-    "goal": _suite("goal", "goal", [("red_cube", "bowl"), ("blue_cylinder", "tray"),
-                                    ("green_block", "plate")], "put"),
+    **{scene: _suite(scene, scene, SPLITS[scene]["train"], STYLE[scene]) for scene in SPLITS},
     "object": _suite("object", "object", [("yellow_cube", "basket"), ("purple_cylinder", "basket"),
                                           ("orange_block", "basket")], "pick"),
     "long": (_both("long", 0, "long", "yellow_cube", "purple_cylinder", "basket"),
              _both("long", 1, "long", "orange_block", "yellow_cube", "basket")),
-    "spatial_ood": _suite("spatial_ood", "spatial", [("cube_on_shelf", "bowl"), ("cube_front", "plate"),
-                                                     ("cube_between", "bowl")], "pick"),
-    "goal_ood": _suite("goal_ood", "goal", [("red_cube", "tray"), ("blue_cylinder", "plate"),
-                                            ("green_block", "bowl")], "put"),
+    **{f"{scene}_{split}": _suite(f"{scene}_{split}", scene, SPLITS[scene][split], STYLE[scene])
+       for split in ("val", "ood") for scene in SPLITS},
 }
 SUITES = tuple(TASKS)
 TRAIN_SUITES = ("spatial", "goal", "object", "long")
+VAL_SUITES = ("spatial_val", "goal_val")
 OOD_SUITES = ("spatial_ood", "goal_ood")
 
 
@@ -247,11 +269,11 @@ def get_task(task_id: str) -> Task:
 
 
 def parse_suites(text: str) -> tuple[str, ...]:
-    """'spatial,goal' or 'all' or 'train' or 'ood' -> suite names, with a clear error."""
-    groups = {"all": SUITES, "train": TRAIN_SUITES, "ood": OOD_SUITES}
+    """'spatial,goal' or 'all' / 'train' / 'val' / 'ood' -> suite names, with a clear error."""
+    groups = {"all": SUITES, "train": TRAIN_SUITES, "val": VAL_SUITES, "ood": OOD_SUITES}
     out = []
     if not text.strip():
-        raise ValueError("--suites '': name at least one suite, or all / train / ood")
+        raise ValueError("--suites '': name at least one suite, or all / train / val / ood")
     for name in filter(None, (s.strip() for s in text.split(","))):
         if name in groups:
             out += groups[name]
@@ -925,16 +947,15 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
             f"grasped the named object {100 * np.mean(grasped):.0f}%)  "
             f"[{n_done}/{n_total} episodes, {el:.0f}s, ETA {el / n_done * (n_total - n_done):.0f}s]"
             + (f"  failures: {why}" if why else ""))
-    s = res["suites"]
-    ind = [s[k]["success"] for k in TRAIN_SUITES if k in s]
-    ood = [s[k]["success"] for k in OOD_SUITES if k in s]
-    res["in_d"] = float(np.mean(ind)) if ind else None
-    res["ood"] = float(np.mean(ood)) if ood else None
-    res["avg"] = float(np.mean(ind + ood))
+    for key, group in (("in_d", TRAIN_SUITES), ("val", VAL_SUITES), ("ood", OOD_SUITES)):
+        rates = [res["suites"][k]["success"] for k in group if k in res["suites"]]
+        res[key] = float(np.mean(rates)) if rates else None
+    res["avg"] = float(np.mean([v["success"] for v in res["suites"].values()]))
     return res
 
 
 TABLE_COLUMNS = (("spatial", "Spatial"), ("goal", "Goal"), ("object", "Object"), ("long", "Long"),
+                 ("spatial_val", "Spatial-Val"), ("goal_val", "Goal-Val"),
                  ("spatial_ood", "Spatial-OOD"), ("goal_ood", "Goal-OOD"))
 
 
@@ -1090,7 +1111,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the task table as JSON")
     s = sub.add_parser("demos", help="generate scripted expert demos (resumable)")
     s.add_argument("--out", required=True, help="demo folder (index.json + one .npz per episode)")
-    s.add_argument("--suites", default="train", help="comma list, or all / train / ood")
+    s.add_argument("--suites", default="train", help="comma list, or all / train / val / ood")
     s.add_argument("--episodes", type=int, default=20, help="demos per task")
     s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
     s.add_argument("--seed", type=int, default=0, help="seeds the episodes' layouts and kicks")
@@ -1104,7 +1125,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="env steps/s and expert success")
     s.add_argument("--episodes", type=int, default=50, help="expert episodes per task")
     s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
-    s.add_argument("--suites", default="all", help="comma list, or all / train / ood")
+    s.add_argument("--suites", default="all", help="comma list, or all / train / val / ood")
     s.add_argument("--json", help="also write the figures to this JSON file")
     s.add_argument("--compare", action="store_true",
                    help="alternate with a reference run that renders with Mesa's worker threads")

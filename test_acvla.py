@@ -46,21 +46,26 @@ def _sim_components(task):
     return [(subs[2 * k], (task.scene, rec)) for k, (_, rec) in enumerate(task.steps)]
 
 
-def test_sim_ood_tasks_recombine_seen_subtasks_only():
+def test_sim_splits_are_honest():
+    for scene, split in sim_tasks.SPLITS.items():
+        items = sim_tasks.SCENES[scene]
+        starts = {it.name for it in items if it.kind == "object"}
+        recs = {it.name for it in items if it.kind == "receptacle"}
+        parts = [*split.values(), sim_tasks.HELD_OUT[scene]]
+        pairs = [p for part in parts for p in part]
+        assert len(starts) >= 4 and len(recs) >= 4
+        assert sorted(pairs) == sorted((s, r) for s in starts for r in recs), scene  # each once
+        assert len(sim_tasks.HELD_OUT[scene]) >= 2
+        train = split["train"]
+        assert {s for s, _ in train} == starts and {r for _, r in train} == recs
+        assert any(sum(r == rec for _, r in train) > 1 for rec in recs)   # two starts, one target
     train = [c for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES) for c in _sim_components(t)]
     picks, places = {p for p, _ in train}, {r for _, r in train}
-    for task in sim_tasks.all_tasks(sim_tasks.OOD_SUITES):
+    for task in sim_tasks.all_tasks(sim_tasks.VAL_SUITES + sim_tasks.OOD_SUITES):
         for pick, place in _sim_components(task):
             assert pick in picks, f"{task.id}: pick '{pick}' is never trained"
             assert place in places, f"{task.id}: place target {place} is never trained"
             assert (pick, place) not in train, f"{task.id}: combination seen in training"
-    # and as in LIBERO, every trained pick goes to exactly one receptacle within a suite
-    for suite in ("spatial", "goal", "object"):
-        targets = {}
-        for t in sim_tasks.TASKS[suite]:
-            for pick, place in _sim_components(t):
-                targets.setdefault(pick, set()).add(place)
-        assert all(len(v) == 1 for v in targets.values())
 
 
 def test_sim_observation_contract():
@@ -181,7 +186,7 @@ def test_sim_demo_round_trip_and_bad_files(tmp_path):
 def test_sim_bad_names_and_sizes_give_clear_errors():
     with pytest.raises(ValueError, match="choose from spatial, goal"):
         sim_tasks.get_task("kitchen/0")
-    with pytest.raises(ValueError, match=r"goal/0 \.\. goal/2"):
+    with pytest.raises(ValueError, match=r"goal/0 \.\. goal/5"):
         sim_tasks.get_task("goal/9")
     with pytest.raises(ValueError, match="image size"):
         sim_tasks.TaskEnv("goal/0", image_size=3)
@@ -1280,7 +1285,7 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
                         "--demos-per-task", "1", "--steps", "4", "--log-every", "2", "--out", str(out),
                         "--eval-episodes", "1"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "| Model | Spatial | Goal | Object | Long | Spatial-OOD | Goal-OOD | AVG |" in r.stdout
+    assert "| Model | Spatial | Goal | Object | Long | Spatial-Val | Goal-Val | Spatial-OOD |" in r.stdout
     assert "ETA" in r.stdout and (out / "eval.json").exists() and "loss by step: 2: " in r.stdout
     r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(out / "checkpoint.pt"),
                         "--suites", "goal_ood", "--episodes", "1", "--views", "no_wrist"],
@@ -1449,7 +1454,8 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
                        "--tries", "1"]) == 0
     frames = {n: len(ET.parse(tmp_path / "assets" / f"{n}.svg").getroot().findall(".//{*}image"))
               for n in ("scenes", "timeline", "ablation", "filmstrip")}
-    assert frames == {"scenes": 12, "timeline": 0, "ablation": 0, "filmstrip": 2 * 2 * 8}
+    assert frames == {"scenes": 2 * len(sim_tasks.SUITES), "timeline": 0, "ablation": 0,
+                      "filmstrip": 2 * 2 * 8}
     ck = acvla.load_checkpoint(tmp_path / "runs" / "raw+sub+mask" / "seed0" / "checkpoint.pt")
     assert ck["train_config"]["sub_ratio"] == 0.5 and ck["train_config"]["mask"]
     logs.clear()                                             # second call: nothing is redone
