@@ -2803,8 +2803,8 @@ def picture_ablation(summary: dict) -> str:
         xr = x0 + gap / 2 + i * (len(groups) * bw + gap)
         for j, (key, _, colour) in enumerate(groups):
             m, (lo, hi), x = s[key]["mean"], s[key]["ci95"], xr + j * bw + bw / 2 - 1
-            body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour),
-                     f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="black"/>']
+            whisker = f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="#000"/>'
+            body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour), whisker]
         body.append(svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"))
     return svg_document(width, 266, body)
 
