@@ -2795,7 +2795,6 @@ def picture_ablation(summary: dict) -> str:
                      f"per task and seed)", font_weight="bold")]
     body += [svg_rect(x0 + i * 90, 24, 10, 10, c) for i, (_, _, c) in enumerate(groups)]
     body += [svg_text(x0 + i * 90 + 14, 33, n) for i, (_, n, _) in enumerate(groups)]
-    body.append(svg_text(x0 + 90 * len(groups), 33, "| whiskers: 95% intervals"))
     for p in (0, 0.25, 0.5, 0.75, 1):
         body += [f'<line x1="{x0}" x2="{width - 10}" y1="{sy(p)}" y2="{sy(p)}" stroke="#ddd"/>',
                  svg_text(x0 - 6, sy(p) + 4, f"{100 * p:.0f}", text_anchor="end")]
@@ -2806,7 +2805,8 @@ def picture_ablation(summary: dict) -> str:
             whisker = f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="#000"/>'
             body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour), whisker]
         body.append(svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"))
-    return svg_document(width, 266, body)
+    body.append(svg_text(x0, 274, "whiskers: 95% intervals (Wilson, or Student t over seeds)"))
+    return svg_document(max(width, 480), 282, body)
 
 
 def record_rollout(policy: Policy, task_id: str, seed: int, after: int = 8) -> tuple[dict, str]:
