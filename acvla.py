@@ -2181,9 +2181,12 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
         "episode_index", "frame_index", "task_index", state_key, "action"]).to_pylist()]
     tasks = {r["task_index"]: next(v for v in r.values() if isinstance(v, str))
              for r in pq.read_table(root / "meta" / "tasks.parquet").to_pylist()}
+    episodes: dict[int, list[dict]] = {}
+    for r in rows:                                                      # one pass over the frames
+        episodes.setdefault(r["episode_index"], []).append(r)
     demos = []
-    for e in sorted({r["episode_index"] for r in rows}):
-        ep = sorted((r for r in rows if r["episode_index"] == e), key=lambda r: r["frame_index"])
+    for e in sorted(episodes):
+        ep = sorted(episodes[e], key=lambda r: r["frame_index"])
         state = np.asarray([r[state_key] for r in ep], np.float64)           # (T, state dim)
         g = np.asarray([r[key][int(dim)] for r in ep], np.float64)            # (T,)
         actions = np.zeros((len(ep), 7))
@@ -3001,7 +3004,8 @@ def add_experiment_commands(sub) -> None:
     q.add_argument("--ablation", default=None, help="an ablation.json to draw as bars")
     q.add_argument("--ckpt", default=None, help="a checkpoint whose rollouts make the filmstrip")
     q.add_argument("--ind-task", default="spatial/0", help="In-D task of the filmstrip")
-    q.add_argument("--ood-task", default="goal_ood/0", help="OOD task of the filmstrip")
+    q.add_argument("--ood-task", default="goal_val/0", help="out-of-distribution task of the "
+                   "filmstrip (a validation task: the test suites are for final figures only)")
     q.add_argument("--tries", type=int, default=10, help="In-D episodes tried for a success")
     q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
     q.set_defaults(func=cmd_pictures)

@@ -4,13 +4,10 @@ LIBERO and LIBERO-OOD in miniature, small enough to train and evaluate on a lapt
 parallel-jaw gripper (0-70 mm opening, like the AgileX PIPER's) is driven in end-effector space over
 a tabletop with coloured objects, receptacles (plate, bowl, tray, basket) and a wooden shelf.
 
-Suites mirror the columns of the AC-VLA paper's Table 1 (section 4.1):
-    spatial, goal, object, long          in-distribution: the training tasks
-    spatial_ood, goal_ood                novel recombinations of sub-tasks seen in training
-As in LIBERO, a suite is one scene whose layout is fixed up to a few centimetres of per-episode
-jitter, and in training each object (or start location) goes to one target only. That is what lets
-a policy memorise holistic trajectories and key the target on the object it holds (paper Figure 1:
-train A->A and B->B, test A->B); the OOD suites measure exactly that failure.
+Suites mirror the paper's Table 1 (section 4.1): spatial, goal, object, long (in distribution),
+spatial_val / goal_val (for every choice) and spatial_ood / goal_ood (the test): recombinations
+of trained sub-tasks that training never pairs. One fixed scene per suite, up to a few cm of
+per-episode jitter, as in LIBERO; README ("The benchmark") has the splits.
 
     python sim_tasks.py list                          # tasks by suite (--json for machines)
     python sim_tasks.py render --task goal/0 --out scene.png     # both camera views, side by side
@@ -118,9 +115,8 @@ def _rec(name, xy):
 
 # The scenes: one fixed layout per suite family, as in LIBERO. The front camera looks along +y.
 SCENES = {
-    # Four identical red cubes told apart only by where they stand (LIBERO-Spatial); receptacles
-    # in two columns, each pair with a cube between them (the fingers close along x, never
-    # towards a wall).
+    # Four identical red cubes told apart by where they stand (LIBERO-Spatial); a cube between
+    # two receptacles sits on their y axis, as the fingers close along x.
     "spatial": (
         Item("shelf", "shelf", (0.0, 0.12), phrase="the wooden shelf"),
         _obj("cube_on_shelf", (0.0, 0.12), "red", "cube", "the red cube on the wooden shelf"),
@@ -216,11 +212,8 @@ def _suite(suite, scene, combos, style):
     return tuple(_pick_place(suite, i, scene, o, r, style) for i, (o, r) in enumerate(combos))
 
 
-# Each scene's (start, receptacle) pairs split four ways. Training: every start and every
-# receptacle occurs, some starts go to two receptacles and some receptacles are reached from two
-# starts (as in LIBERO). Validation: every choice of method, model or recipe is made on these.
-# Test (the OOD suites): evaluated once per final model. HELD_OUT: never trained or evaluated
-# here, kept back to check final figures on. A test checks the split from this table.
+# Each scene's (start, receptacle) pairs split four ways (README, "The benchmark"): train,
+# val (every choice), ood (the test, once per final model), HELD_OUT (never used here).
 SPLITS = {
     "spatial": {"train": [("cube_on_shelf", "plate"), ("cube_front", "bowl"), ("cube_left", "tray"),
                           ("cube_right", "basket"), ("cube_on_shelf", "tray"), ("cube_front", "basket")],
@@ -281,7 +274,7 @@ def parse_suites(text: str) -> tuple[str, ...]:
             out.append(name)
         else:
             raise ValueError(f"unknown suite {name!r}; choose from {', '.join(SUITES)} "
-                             f"or all, train, ood")
+                             f"or all, train, val, ood")
     return tuple(dict.fromkeys(out))
 
 
@@ -1018,17 +1011,13 @@ def png_bytes(image: np.ndarray) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
 
 
-def write_png(path: str | Path, image: np.ndarray) -> None:
-    Path(path).write_bytes(png_bytes(image))
-
-
 def render_task(task_id: str, out: str | Path, image_size: int = 128, seed: int = 0) -> None:
     """Third-person and wrist views at the start of an episode and mid-transport, as one PNG."""
     env = TaskEnv(task_id, image_size)
     ep = run_expert(env, seed)
     t = int(np.argmax(ep["phase"] == PHASES.index("transport"))) + 8
     cols = [np.concatenate([ep["third"][i], ep["wrist"][i]], 0) for i in (0, min(t, len(ep["third"]) - 1))]
-    write_png(out, np.concatenate(cols, 1))
+    Path(out).write_bytes(png_bytes(np.concatenate(cols, 1)))
     env.close()
 
 
