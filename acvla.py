@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import functools
 import html
 import http.client
 import inspect
@@ -206,6 +207,8 @@ class TrainConfig:
     """hide the wrist view of place-phase samples in training (sec. 3.3); --no-mask: raw"""
     mask_prob: float = 0.5
     """chance that a place-phase sample is masked (README: why not 1)"""
+    recombine: float = 0.5
+    """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
     proprio: str = "gripper"
     """state the policy sees: 'gripper' (finger opening only) or 'full' (+ ee pose)"""
     state_noise: float = 0.2
@@ -240,6 +243,7 @@ class TrainConfig:
               f"between 1 and the horizon {self.horizon}")
         check(0 < self.mask_prob <= 1, f"--mask-prob {self.mask_prob}",
               "a probability in (0, 1]; --no-mask switches masking off")
+        check(0 <= self.recombine <= 1, f"--recombine {self.recombine}", "a probability in [0, 1]")
         check(self.image_shift >= 0 and self.state_noise >= 0 and self.lr > 0,
               f"--image-shift {self.image_shift} --state-noise {self.state_noise} --lr {self.lr}",
               "shift and noise must be >= 0, the learning rate > 0")
@@ -1029,6 +1033,8 @@ class DemoDataset:
     horizon: int               # H, the action chunk length
     dropped: list[tuple[int, str]]   # (demo index, reason) of demos not in the dataset at all
     left_out: list[tuple[int, str]]  # (demo index, reason) of kept demos without sub-tasks
+    segment: np.ndarray | None = None  # int8 (M,) sub-task index k of each step, -1 if none
+    recombined: dict | None = None   # (full instr id, k) -> int64 ids of recombinations (below)
 
     @property
     def full_ids(self) -> np.ndarray:
@@ -1043,8 +1049,9 @@ class DemoDataset:
 
 
 def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
-                  align: AlignConfig | None = None) -> DemoDataset:
-    """D_full and D_sub from demos and their alignments (align_demos).
+                  align: AlignConfig | None = None, recombine: bool = False) -> DemoDataset:
+    """D_full and D_sub from demos and their alignments (align_demos); with recombine, also
+    each full instruction's recombinations per sub-task (recombinations, below).
 
     Demos that are empty, hold NaN/inf or have no usable instruction are dropped (.dropped);
     demos the aligner left out keep their full-demo samples (.left_out). The images are
@@ -1073,6 +1080,10 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
     state = np.empty((M, STATE_DIM), np.float32)                           # (M, 7)
     actions = np.empty((M, ACTION_DIM), np.float32)                        # (M, 7)
     mask = np.empty(M, bool)                                               # (M,)
+    segment = np.full(M, -1, np.int8)                                      # (M,)
+    alternatives = recombinations([demos[i] for i in keep], [alignments[i] for i in keep]) \
+        if recombine else {}
+    recombined: dict[tuple[int, int], np.ndarray] = {}
     vocab: dict[str, int] = {}
     rows, episodes, left_out = [], [], []
     offset = 0
@@ -1090,8 +1101,12 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
         full_id = vocab.setdefault(check_instruction(d["meta"]["instruction"]), len(vocab))
         rows.append(np.stack([t, np.full(T, offset + T), np.full(T, full_id), mask[sl],
                               np.zeros(T)], axis=1))
-        for s in al.segments if al.ok else []:
+        for k, s in enumerate(al.segments if al.ok else []):
             ts = np.arange(offset + s.start, offset + s.end)
+            segment[ts] = k
+            alts = alternatives.get(d["meta"]["instruction"], {}).get(k, [])
+            if alts:
+                recombined[full_id, k] = np.array([vocab.setdefault(a, len(vocab)) for a in alts])
             sub_id = vocab.setdefault(s.instruction, len(vocab))
             rows.append(np.stack([ts, np.full(len(ts), offset + s.end), np.full(len(ts), sub_id),
                                   mask[ts], np.ones(len(ts))], axis=1))
@@ -1099,7 +1114,62 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
         offset += T
     samples = np.concatenate(rows).astype(np.int64)                        # (n, 5)
     return DemoDataset(third, wrist, state, actions, mask, np.array(episodes, np.int64), samples,
-                       list(vocab), compute_norm_stats(state, actions), horizon, dropped, left_out)
+                       list(vocab), compute_norm_stats(state, actions), horizon, dropped, left_out,
+                       segment, recombined)
+
+
+# Recombined instructions (a relabelling of full-demo samples; TrainConfig.recombine). While the
+# hand carries out one sub-task of a pick-and-place demo, the other sub-task's phrase does not
+# change what it should do: during "place it on the plate" the full instruction may name any
+# object, during "pick up the bowl" any target. So the full instruction with that phrase swapped
+# for another demo's (same suite) labels the step as correctly as its own, and the pick phrase
+# stops predicting the target. Recombined strings can be instructions no demo shows whole (the
+# out-of-distribution ones among them); a whole trajectory of such a pair is never shown.
+#   "pick up the red cube on the shelf and place it on the plate", during the place, becomes
+#   "pick up the red cube in front of the shelf and place it on the plate"
+def subtask_phrase(subtask: str) -> str:
+    """What a pick or place sub-task names: 'pick up the bowl' -> 'the bowl', 'place it on
+    the plate' -> 'on the plate' (the grammar's two leading words dropped)."""
+    return subtask.split(" ", 2)[-1]
+
+
+def recombinations(demos: list[dict], alignments: list[Alignment]) -> dict[str, dict[int, list]]:
+    """Full instruction -> {sub-task k: the instruction with the OTHER sub-task's phrase swapped
+    for every other phrase of that kind in the same suite}. Only aligned demos of one pick and
+    one place whose phrases occur once each in the instruction take part."""
+    pairs = {}                                        # instruction -> (suite, pick, place)
+    for d, al in zip(demos, alignments):
+        instr = d["meta"]["instruction"]
+        if al.ok and [s.phase for s in al.segments] == ["pick", "place"]:
+            phrases = [subtask_phrase(s.instruction) for s in al.segments]
+            if all(instr.lower().count(p) == 1 for p in phrases):
+                pairs[instr] = (d["meta"].get("suite", ""), *phrases)
+    pools: dict[tuple[str, int], set[str]] = {}       # (suite, 0 pick / 1 place) -> phrases
+    for suite, *phrases in pairs.values():
+        for j, p in enumerate(phrases):
+            pools.setdefault((suite, j), set()).add(p)
+    out = {}
+    for instr, (suite, *phrases) in pairs.items():
+        low = instr.lower()
+        # during sub-task k the phrase of sub-task 1 - k is swapped
+        out[instr] = {k: [low.replace(phrases[1 - k], q) for q in
+                          sorted(pools[suite, 1 - k] - {phrases[1 - k]})] for k in (0, 1)}
+    return out
+
+
+def recombine(ds: DemoDataset, rows: np.ndarray, instr: torch.Tensor, prob: float,
+              generator: torch.Generator) -> torch.Tensor:
+    """(B,) instruction ids of a batch -> the same with each full-demo sample that has
+    recombinations relabelled, with probability prob, by one of them drawn uniformly."""
+    s = ds.samples[np.asarray(rows, np.int64)]                             # (B, 5)
+    k = ds.segment[s[:, SAMPLE_STEP]]                                      # (B,)
+    draw, which = torch.rand(2, len(rows), generator=generator, device=generator.device).cpu()
+    out = instr.clone()
+    for b in range(len(rows)):
+        alts = ds.recombined.get((int(instr[b]), int(k[b])))
+        if alts is not None and not s[b, SAMPLE_IS_SUB] and draw[b] < prob:
+            out[b] = int(alts[int(which[b] * len(alts))])
+    return out
 
 
 # "At each training step, mini-batches are sampled from D_full and D_sub with a fixed ratio":
@@ -1639,6 +1709,7 @@ NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # chan
 def recipe(train_config: TrainConfig | dict) -> dict:
     """The settings that make the weights: what --resume and the ablation's reuse compare."""
     d = asdict(train_config) if isinstance(train_config, TrainConfig) else dict(train_config)
+    d = {**asdict(TrainConfig()), **d}        # a setting older runs lack has its default
     return {k: v for k, v in d.items() if k not in NOT_WEIGHTS}
 
 
@@ -1691,13 +1762,19 @@ def lr_at(step: int, lr: float, warmup: int, steps: int) -> float:
     return lr * (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> DemoDataset:
-    """Demos (generated by the simulator's expert once, cached on disk) -> sub-tasks -> dataset."""
+def ensure_demos(cfg: TrainConfig, log=print) -> Path:
+    """The demo folder, generated with the simulator's expert when it has no index.json."""
     folder = Path(cfg.demos)
     if not (folder / "index.json").exists():
         log(f"generating {cfg.demos_per_task} expert demos per task into {folder} ...")
         sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, cfg.demos_per_task,
                                  cfg.image_size, cfg.seed, log=log)
+    return folder
+
+
+def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> DemoDataset:
+    """Demos (generated by the simulator's expert once, cached on disk) -> sub-tasks -> dataset."""
+    folder = ensure_demos(cfg, log)
     demos = sim_tasks.load_demo_dir(folder)
     check(bool(demos), f"{folder}", "lists no demos; delete its index.json to regenerate it")
     check(demos[0]["third"].shape[1] == cfg.image_size, f"{folder}", f"holds "
@@ -1718,7 +1795,7 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
                       f"{sim_tasks.DEMO_ACTION_NOISE} m; expect other numbers than README's")
     subtasks = decompose_demos(demos, decomposer)
     alignments, fit = align_demos(demos, subtasks, cfg.align)
-    ds = build_dataset(demos, alignments, cfg.horizon, cfg.align)
+    ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)
     log(f"{len(demos)} demos, {len(ds.actions)} steps; {fit}")
     log(f"aligned {len(demos) - len(ds.left_out) - len(ds.dropped)} demos, left out "
         f"{len(ds.left_out)} (full-demo samples only), dropped {len(ds.dropped)}; "
@@ -1840,8 +1917,11 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     try:
         for step in range(start, min(cfg.steps, stop_at or cfg.steps)):
             noise.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)  # state, mask, tau, eps
-            b = collate(ds, sampler.next_batch())
-            batch = model_inputs(b["third"], b["wrist"], b["state"], instr_tokens[b["instr"]],
+            rows = sampler.next_batch()
+            b = collate(ds, rows)
+            instr = recombine(ds, rows, b["instr"], cfg.recombine, noise) if cfg.recombine \
+                else b["instr"]
+            batch = model_inputs(b["third"], b["wrist"], b["state"], instr_tokens[instr],
                                  ds.stats, device, cfg.state_noise, noise)
             batch["mask_wrist"] = wrist_mask(b["mask_wrist"], mask_prob, noise).to(device)
             if cfg.image_shift:
@@ -2336,10 +2416,10 @@ def main(argv: list[str] | None = None) -> int:
 # evaluated on the same episodes; only the recipe differs. Finished rows are found on disk and
 # reused, so a run that stops picks up where it was, and --rows / --seeds add work to a table.
 ABLATION_ROWS = {      # Table 2: row -> TrainConfig overrides; raw / sub = which samples
-    "raw": dict(sub_ratio=0.0, mask=False),
-    "sub": dict(sub_ratio=1.0, mask=False),
+    "raw": dict(sub_ratio=0.0, mask=False, recombine=0.0),   # recombined instructions need the
+    "sub": dict(sub_ratio=1.0, mask=False, recombine=0.0),   # decomposer, and full-demo samples
     "raw+sub": dict(sub_ratio=0.5, mask=False),
-    "raw+mask": dict(sub_ratio=0.0, mask=True),
+    "raw+mask": dict(sub_ratio=0.0, mask=True, recombine=0.0),
     "raw+sub+mask": dict(sub_ratio=0.5, mask=True),
 }
 T_975 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26)  # Student t quantiles, df 1..9
@@ -2523,7 +2603,7 @@ def format_ablation(summary: dict) -> str:
 
 def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: int = 10,
            view_rows=("raw",), probe_episodes: int = 5, root="runs/ablation",
-           results="results", log=print) -> dict:
+           results="results", jobs: int = 1, log=print) -> dict:
     """Train and evaluate every (row, seed) not already on disk, then the view ablation and the
     attention probe; write results/ablation.json and .md after every finished piece of work."""
     unknown = [r for r in rows if r not in ABLATION_ROWS]
@@ -2543,15 +2623,31 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         write_atomic(results / f"{name}.md", format_ablation(summary) + "\n")
         write_atomic(results / f"{name}.svg", picture_ablation(summary))
 
+    work = [(seed, row) for seed in seeds for row in rows]
+    log(f"== ablation: {len(work)} (row, seed) runs, {jobs} at a time")
+    # jobs > 1: rows train side by side in processes of cores / jobs threads each, which on a
+    # small CPU gets more samples/s out of it than one run on every core (README, "Speed")
+    pool = None
+    if jobs > 1:
+        ensure_demos(base, log)                       # once, before the runs share the folder
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        os.environ["OMP_NUM_THREADS"] = str(max(1, torch.get_num_threads() // jobs))  # children
+        pool = ProcessPoolExecutor(jobs, multiprocessing.get_context("spawn"))
+    runs = (pool.map if pool else map)(trained_and_evaluated, *zip(*[
+        (row_config(row, seed), episodes, "both", sim_tasks.SUITES,
+         functools.partial(print, f"[{row} seed {seed}]") if pool else log)
+        for seed, row in work]))
     per_row: dict[str, list[dict]] = {}
-    for i, (seed, row) in enumerate((s, r) for s in seeds for r in rows):
-        log(f"== ablation {row}, seed {seed} [{i + 1}/{len(rows) * len(seeds)}, "
+    for i, ((seed, row), res) in enumerate(zip(work, runs)):
+        log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
             f"{time.time() - t0:.0f}s so far]")
-        per_row.setdefault(row, []).append(
-            trained_and_evaluated(row_config(row, seed), episodes, log=log))
+        per_row.setdefault(row, []).append(res)
         summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
         summary["claims"] = ablation_claims(summary["rows"])
         save()
+    if pool:
+        pool.shutdown()
     for row in [r for r in view_rows if r in rows]:
         by_view = {"both": per_row[row]}
         for view in ("no_third", "no_wrist"):
@@ -2896,12 +2992,13 @@ def cmd_ablate(args) -> int:
     base = config_from_args(TrainConfig, args, **(TINY if args.tiny else {}))
     root = args.root or ("runs/ablation_tiny" if args.tiny else "runs/ablation")
     episodes = args.eval_episodes if args.eval_episodes is not None else 2 if args.tiny else 10
-    check(episodes >= 1, f"--eval-episodes {episodes}", "must be >= 1")
+    check(episodes >= 1 and args.jobs >= 1, f"--eval-episodes {episodes} --jobs {args.jobs}",
+          "both must be >= 1")
     unknown = [r for r in args.view_rows.split(",") if r and r not in ABLATION_ROWS]
     check(not unknown, f"--view-rows {','.join(unknown)}", f"choose from {', '.join(ABLATION_ROWS)}")
     ablate(base, [r.strip() for r in args.rows.split(",")], parse_ints(args.seeds, "--seeds"),
            episodes, [r for r in args.view_rows.split(",") if r], args.probe_episodes, root,
-           args.results or (root if args.tiny else "results"))
+           args.results or (root if args.tiny else "results"), args.jobs)
     return 0
 
 
@@ -2973,6 +3070,8 @@ def add_experiment_commands(sub) -> None:
                    help="OOD episodes per task for the attention probe; 0 = skip")
     q.add_argument("--root", default=None, help="run folders (default runs/ablation[_tiny])")
     q.add_argument("--results", default=None, help="where ablation.json/.md go (default results/)")
+    q.add_argument("--jobs", type=int, default=1, help="rows trained side by side, each on "
+                   "cores / jobs threads (2 on a 2-core CPU: README, Speed)")
     q.set_defaults(func=cmd_ablate)
 
     q = sub.add_parser("probe", help="attention per token on wrist / third-person / text "

@@ -707,6 +707,40 @@ def test_data_chunks_pad_at_segment_end_with_zero_motion_and_last_gripper():
     np.testing.assert_array_equal(raw_end[3:, :6], 0.0)
 
 
+def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
+    instructions = [("pick up the red cube and place it on the plate", "a"),
+                    ("pick up the blue bowl and place it in the basket", "a"),
+                    ("pick up the green cup and place it in the tray", "b")]   # another suite
+    demos, als = [], []
+    for instr, suite in instructions:
+        demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+        demo["meta"] = {"instruction": instr, "suite": suite}
+        demos.append(demo)
+        als.append(acvla.align_demo(demo, acvla.RuleDecomposer().decompose(instr), 1e-3,
+                                    acvla.AlignConfig(eps=1e-3)))
+    ds = acvla.build_dataset(demos, als, horizon=8, recombine=True)
+    names = {(ds.instructions[i], k): [ds.instructions[a] for a in alts]
+             for (i, k), alts in ds.recombined.items()}
+    assert names == {  # during the pick any target, during the place any object (same suite)
+        (instructions[0][0], 0): ["pick up the red cube and place it in the basket"],
+        (instructions[0][0], 1): ["pick up the blue bowl and place it on the plate"],
+        (instructions[1][0], 0): ["pick up the blue bowl and place it on the plate"],
+        (instructions[1][0], 1): ["pick up the red cube and place it in the basket"]}
+    assert ds.segment[:60].tolist() == [0] * 18 + [1] * 42          # pick ends at the grasp
+    rows = np.arange(len(ds))
+    g = torch.Generator().manual_seed(0)
+    instr = torch.from_numpy(ds.samples[:, acvla.SAMPLE_INSTR].copy())
+    out = acvla.recombine(ds, rows, instr, 1.0, g)
+    changed = (out != instr).numpy()
+    full_ab = (ds.samples[:, acvla.SAMPLE_IS_SUB] == 0) & (ds.samples[:, 0] < 120)
+    assert changed.tolist() == full_ab.tolist()      # every full-demo step of suite a, no other
+    assert ds.instructions[out[20]] == "pick up the blue bowl and place it on the plate"
+    assert torch.equal(acvla.recombine(ds, rows, instr, 0.0, g), instr)
+    plain = acvla.build_dataset(demos, als, horizon=8)                    # off: as before
+    assert len(plain.instructions) == 9 and not plain.recombined          # 3 full + 6 sub
+    np.testing.assert_array_equal(plain.samples[:, [0, 1, 3, 4]], ds.samples[:, [0, 1, 3, 4]])
+
+
 def test_data_collate_returns_the_batch_contract():
     demo, ds = _data_small_dataset(horizon=8)
     rows = np.array([0, 1, 70, len(ds) - 1])
@@ -1431,7 +1465,8 @@ def test_ablation_claims_read_the_numbers():
     assert not {c: ok for c, ok, _ in acvla.ablation_claims(rows)}["their OOD 95% intervals are apart"]
 
 
-def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path, monkeypatch):
+def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path, monkeypatch,
+                                                             capfd):
     import sim_tasks
     monkeypatch.setattr(sim_tasks.Task, "max_steps", property(lambda task: 12))  # short episodes
     base = _train_cfg(_train_demos, tmp_path / "unused")
@@ -1458,8 +1493,11 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
                       "filmstrip": 2 * 2 * 8}
     ck = acvla.load_checkpoint(tmp_path / "runs" / "raw+sub+mask" / "seed0" / "checkpoint.pt")
     assert ck["train_config"]["sub_ratio"] == 0.5 and ck["train_config"]["mask"]
-    logs.clear()                                             # second call: nothing is redone
-    again = acvla.ablate(base, log=logs.append, **{**kw, "probe_episodes": 0})
+    logs.clear()                           # second call, rows in 2 processes: nothing is redone
+    capfd.readouterr()
+    again = acvla.ablate(base, log=logs.append, jobs=2, **{**kw, "probe_episodes": 0})
+    workers = capfd.readouterr().out
+    assert workers.count("reusing eval.json") == 2 and "training" not in workers
     assert not any(str(l).startswith("training") for l in logs)
     assert json.loads(json.dumps(again["rows"])) == json.loads(json.dumps(summary["rows"]))
     logs.clear()                         # another re-planning interval: re-evaluated, not retrained
