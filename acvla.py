@@ -1163,13 +1163,13 @@ def recombine(ds: DemoDataset, rows: np.ndarray, instr: torch.Tensor, prob: floa
     recombinations relabelled, with probability prob, by one of them drawn uniformly."""
     s = ds.samples[np.asarray(rows, np.int64)]                             # (B, 5)
     k = ds.segment[s[:, SAMPLE_STEP]]                                      # (B,)
-    draw, which = torch.rand(2, len(rows), generator=generator, device=generator.device).cpu()
-    out = instr.clone()
-    for b in range(len(rows)):
-        alts = ds.recombined.get((int(instr[b]), int(k[b])))
-        if alts is not None and not s[b, SAMPLE_IS_SUB] and draw[b] < prob:
+    draw, which = torch.rand(2, len(rows), generator=generator, device=generator.device).tolist()
+    out = instr.tolist()
+    for b, (i, kb, sub) in enumerate(zip(out, k.tolist(), s[:, SAMPLE_IS_SUB].tolist())):
+        alts = ds.recombined.get((i, kb))
+        if alts is not None and not sub and draw[b] < prob:
             out[b] = int(alts[int(which[b] * len(alts))])
-    return out
+    return torch.tensor(out, dtype=instr.dtype)
 
 
 # "At each training step, mini-batches are sampled from D_full and D_sub with a fixed ratio":
@@ -2212,9 +2212,9 @@ def print_results(name: str, res: dict, path: Path) -> None:
         f"{k} {100 * v['grasped']:.0f}" for k, v in res["suites"].items()))
 
 
-def evaluate_policy(policy: Policy, suites, episodes: int, seeds, **extra) -> dict:
+def evaluate_policy(policy: Policy, suites, episodes: int, seeds, log=print, **extra) -> dict:
     """sim_tasks.evaluate, with how the policy was run recorded next to its figures."""
-    res = sim_tasks.evaluate(policy, suites, episodes, seeds)
+    res = sim_tasks.evaluate(policy, suites, episodes, seeds, log=log)
     return {**res, "views": policy.views, "mask_at_inference": policy.mask_at_inference,
             "exec_steps": policy.exec_steps, **extra}
 
@@ -2456,7 +2456,7 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
         train(cfg, resume=True, log=log)
     log(f"evaluating {ckpt} ({views}, {episodes} episodes per task) ...")
     policy = load_policy(ckpt, pick_device(cfg.device), views=views, exec_steps=cfg.exec_steps)
-    res = evaluate_policy(policy, suites, episodes, (0,), train_config=asdict(cfg),
+    res = evaluate_policy(policy, suites, episodes, (0,), log, train_config=asdict(cfg),
                           format=CKPT_FORMAT)
     write_atomic(path, json.dumps(res, indent=1))
     return res

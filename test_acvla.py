@@ -1386,6 +1386,7 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
            (["eval", "--ckpt", ckpt, "--out", str(tmp_path / "missing" / "x.json")], "--out"),
            (["eval", "--ckpt", ckpt, "--device", "nonsense"], "--device nonsense"),
            (["train", "--steps", "0"], "--steps 0"), (["train", "--sub-ratio", "2"], "--sub-ratio"),
+           (["train", "--recombine", "-1"], "--recombine -1"), (["ablate", "--jobs", "0"], "--jobs 0"),
            (["train", "--image-size", "128"], "--image-size 128"),
            (["train", "--tiny", "--demos", str(_train_demos), "--out", str(tmp_path / "x")],
             "demos per task"),
