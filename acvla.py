@@ -2905,7 +2905,7 @@ def picture_ablation(summary: dict) -> str:
             body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour), whisker]
         body.append(svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"))
     body.append(svg_text(x0, 274, "whiskers: 95% intervals (Wilson, or Student t over seeds)"))
-    return svg_document(max(width, 480), 282, body)
+    return svg_document(max(width, x0 + 90 * len(groups) + 30), 282, body)   # room for the legend
 
 
 def record_rollout(policy: Policy, task_id: str, seed: int, after: int = 8) -> tuple[dict, str]:
