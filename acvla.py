@@ -1704,12 +1704,13 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
 # resumed from a checkpoint continues exactly as if it had never stopped.
 CKPT_FORMAT = "acvla-checkpoint-3"   # history in README, "Layout of a run"
 NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # change no weight
+BEFORE_FLAG = {"recombine": 0.0}   # a setting older runs lack, at the value they trained with
 
 
 def recipe(train_config: TrainConfig | dict) -> dict:
     """The settings that make the weights: what --resume and the ablation's reuse compare."""
     d = asdict(train_config) if isinstance(train_config, TrainConfig) else dict(train_config)
-    d = {**asdict(TrainConfig()), **d}        # a setting older runs lack has its default
+    d = {**BEFORE_FLAG, **d}
     return {k: v for k, v in d.items() if k not in NOT_WEIGHTS}
 
 

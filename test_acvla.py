@@ -738,6 +738,10 @@ def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
     assert torch.equal(acvla.recombine(ds, rows, instr, 0.0, g), instr)
     plain = acvla.build_dataset(demos, als, horizon=8)                    # off: as before
     assert len(plain.instructions) == 9 and not plain.recombined          # 3 full + 6 sub
+    older = acvla.asdict(acvla.TrainConfig())                  # a run from before the flag
+    del older["recombine"]
+    assert acvla.recipe(older) == acvla.recipe(acvla.TrainConfig(recombine=0.0))  # not reused
+    assert acvla.recipe(older) != acvla.recipe(acvla.TrainConfig())              # as a new one
     np.testing.assert_array_equal(plain.samples[:, [0, 1, 3, 4]], ds.samples[:, [0, 1, 3, 4]])
 
 
