@@ -1098,13 +1098,14 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
             left_out.append((i, al.reason))
             mask[sl] = gripper_closed(d, align or AlignConfig())
         t = np.arange(offset, offset + T)                                  # (T,) global steps
-        full_id = vocab.setdefault(check_instruction(d["meta"]["instruction"]), len(vocab))
+        full = check_instruction(d["meta"]["instruction"])
+        full_id = vocab.setdefault(full, len(vocab))
         rows.append(np.stack([t, np.full(T, offset + T), np.full(T, full_id), mask[sl],
                               np.zeros(T)], axis=1))
         for k, s in enumerate(al.segments if al.ok else []):
             ts = np.arange(offset + s.start, offset + s.end)
             segment[ts] = k
-            alts = alternatives.get(d["meta"]["instruction"], {}).get(k, [])
+            alts = alternatives.get(full, {}).get(k, [])
             if alts:
                 recombined[full_id, k] = np.array([vocab.setdefault(a, len(vocab)) for a in alts])
             sub_id = vocab.setdefault(s.instruction, len(vocab))
@@ -1139,7 +1140,7 @@ def recombinations(demos: list[dict], alignments: list[Alignment]) -> dict[str, 
     one place whose phrases occur once each in the instruction take part."""
     pairs = {}                                        # instruction -> (suite, pick, place)
     for d, al in zip(demos, alignments):
-        instr = d["meta"]["instruction"]
+        instr = check_instruction(d["meta"]["instruction"])        # as build_dataset keys it
         if al.ok and [s.phase for s in al.segments] == ["pick", "place"]:
             phrases = [subtask_phrase(s.instruction) for s in al.segments]
             if all(instr.lower().count(p) == 1 for p in phrases):
@@ -2626,19 +2627,22 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
 
     work = [(seed, row) for seed in seeds for row in rows]
     log(f"== ablation: {len(work)} (row, seed) runs, {jobs} at a time")
-    # jobs > 1: rows train side by side in processes of cores / jobs threads each, which on a
-    # small CPU gets more samples/s out of it than one run on every core (README, "Speed")
+    calls = [(row_config(row, seed), episodes, "both", sim_tasks.SUITES,
+              functools.partial(print, f"[{row} seed {seed}]") if jobs > 1 else log)
+             for seed, row in work]
     pool = None
     if jobs > 1:
-        ensure_demos(base, log)                       # once, before the runs share the folder
+        # rows side by side in processes of cores / jobs threads each: on a small CPU that gets
+        # more samples/s out of it than one run on every core (README, "Speed")
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
-        os.environ["OMP_NUM_THREADS"] = str(max(1, torch.get_num_threads() // jobs))  # children
-        pool = ProcessPoolExecutor(jobs, multiprocessing.get_context("spawn"))
-    runs = (pool.map if pool else map)(trained_and_evaluated, *zip(*[
-        (row_config(row, seed), episodes, "both", sim_tasks.SUITES,
-         functools.partial(print, f"[{row} seed {seed}]") if pool else log)
-        for seed, row in work]))
+        ensure_demos(base, log)                       # once, before the runs share the folder
+        threads = max(1, torch.get_num_threads() // jobs)
+        pool = ProcessPoolExecutor(jobs, multiprocessing.get_context("spawn"),
+                                   torch.set_num_threads, (threads,))
+        runs = pool.map(trained_and_evaluated, *zip(*calls))
+    else:
+        runs = (trained_and_evaluated(*c) for c in calls)
     per_row: dict[str, list[dict]] = {}
     for i, ((seed, row), res) in enumerate(zip(work, runs)):
         log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
