@@ -2214,9 +2214,10 @@ def print_results(name: str, res: dict, path: Path) -> None:
         f"{k} {100 * v['grasped']:.0f}" for k, v in res["suites"].items()))
 
 
-def evaluate_policy(policy: Policy, suites, episodes: int, seeds, log=print, **extra) -> dict:
+def evaluate_policy(policy: Policy, suites, episodes: int, seeds, log=print,
+                    paraphrased: bool = False, **extra) -> dict:
     """sim_tasks.evaluate, with how the policy was run recorded next to its figures."""
-    res = sim_tasks.evaluate(policy, suites, episodes, seeds, log=log)
+    res = sim_tasks.evaluate(policy, suites, episodes, seeds, paraphrased, log=log)
     return {**res, "views": policy.views, "mask_at_inference": policy.mask_at_inference,
             "exec_steps": policy.exec_steps, **extra}
 
@@ -2323,13 +2324,15 @@ def cmd_eval(args) -> int:
     check(args.episodes >= 1, f"--episodes {args.episodes}", "must be >= 1")
     seeds = parse_ints(args.seeds, "--seeds")
     suites = sim_tasks.parse_suites(args.suites)
+    stem = "eval" if args.views == "both" else f"eval_{args.views}"
     out = Path(args.out) if args.out else Path(args.ckpt).with_name(
-        "eval.json" if args.views == "both" else f"eval_{args.views}.json")
+        stem + ("_paraphrased" if args.paraphrase else "") + ".json")
     check(out.parent.is_dir(), f"--out {out}", f"the folder {out.parent} does not exist")
     policy = load_policy(args.ckpt, pick_device(args.device), views=args.views,
                          mask_at_inference=args.mask_at_inference, use_ema=not args.no_ema,
                          exec_steps=args.exec_steps)
-    res = evaluate_policy(policy, suites, args.episodes, seeds, ckpt=str(args.ckpt))
+    res = evaluate_policy(policy, suites, args.episodes, seeds, paraphrased=args.paraphrase,
+                          ckpt=str(args.ckpt))
     print_results(Path(args.ckpt).parent.name, res, out)
     return 0
 
@@ -2387,11 +2390,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--views", default="both", choices=VIEWS, help="blank a camera (Table 3)")
     q.add_argument("--mask-at-inference", action="store_true", help="hide the wrist view always")
     q.add_argument("--no-ema", action="store_true", help="raw weights instead of the EMA")
+    q.add_argument("--paraphrase", action="store_true", help="tell every task its instruction in "
+                   "LIBERO's other phrasing (one-object suites)")
     q.add_argument("--exec-steps", type=int, default=None,
                    help="actions executed per chunk before re-planning (default: as trained)")
     q.add_argument("--device", default="auto", help="auto (cuda -> mps -> cpu), cpu, cuda, ...")
     q.add_argument("--out", default=None, help="results JSON (default: eval.json next to the "
-                   "checkpoint; eval_VIEWS.json for another --views)")
+                   "checkpoint; eval_VIEWS.json for another --views, eval_paraphrased.json)")
     q.set_defaults(func=cmd_eval)
     add_experiment_commands(sub)
     return p
@@ -2564,6 +2569,39 @@ def format_probe_row(name: str, p: dict) -> str:
     """One probe_attention() result -> a Markdown table row, weights x 100."""
     return f"| {name} | " + " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS) + \
         f" | {p['chunks']} |"
+
+
+def trained_place_instruction(task: sim_tasks.Task) -> str:
+    """The instruction of the first training task of the same scene that places in this
+    one-step task's receptacle: words a policy was trained to follow for this place."""
+    if len(task.steps) != 1:
+        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
+    for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES):
+        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == task.steps[0][1]:
+            return t.instruction
+    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in "
+                     f"{task.steps[0][1]}")
+
+
+def swap_test(policy: Policy, suites=sim_tasks.OOD_SUITES, episodes: int = 10,
+              swap_after: int = 10, log=print) -> dict:
+    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
+    its own instruction throughout, and told the trained instruction for its receptacle once the
+    object is held. -> {task id: outcome counts of both}."""
+    out = {}
+    for task in sim_tasks.all_tasks(suites):
+        seeds = sim_tasks.eval_episode_seeds(task, episodes)
+        swapped_in, counts = trained_place_instruction(task), {}
+        for name, place in (("own", None), ("swapped", swapped_in)):
+            outcomes = [o for o, _ in sim_tasks.rollout(policy, task.id, seeds, swap_after=swap_after,
+                                                        place_instruction=place)]
+            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
+        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
+        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
+        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
+            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
+            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
+    return out
 
 
 def format_ablation(summary: dict) -> str:
@@ -3022,8 +3060,7 @@ def cmd_swap(args) -> int:
           f"{args.episodes}", "both must be >= 1")
     policy = load_policy(args.ckpt, pick_device(args.device), exec_steps=args.exec_steps)
     print(f"instruction swap after {args.after} closed steps, {args.episodes} episodes per task")
-    res = sim_tasks.swap_test(policy, sim_tasks.parse_suites(args.suites), args.episodes,
-                              args.after)
+    res = swap_test(policy, sim_tasks.parse_suites(args.suites), args.episodes, args.after)
     if args.out:
         write_atomic(Path(args.out), json.dumps({"ckpt": str(args.ckpt), "episodes": args.episodes,
                                                  "swap_after": args.after, "tasks": res}, indent=1))

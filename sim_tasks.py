@@ -201,6 +201,15 @@ def _pick_place(suite, i, scene, obj, rec, style):
     return Task(suite, i, scene, text, ((obj, rec),))
 
 
+def paraphrase(task: Task) -> str:
+    """A one pick-and-place task's instruction in LIBERO's other phrasing ('put X on Y' <->
+    'pick up X and place it on Y'); training has every word of both."""
+    if len(task.steps) != 1:
+        raise ValueError(f"{task.id}: only a one pick-and-place task has another phrasing")
+    other = "put" if task.instruction.startswith("pick up ") else "pick"
+    return _pick_place(task.suite, task.index, task.scene, *task.steps[0], other).instruction
+
+
 def _both(suite, i, scene, obj_a, obj_b, rec):
     items = _items(scene)
     r = items[rec]
@@ -655,7 +664,6 @@ def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float
     kick = np.random.default_rng([seed, 2])
     keys = ("third", "wrist", "ee_pose", "gripper")
     frames = {k: [] for k in (*keys, "actions", "phase", "subtask")}
-    success = False
     while not expert.done and env.steps < env.max_steps:
         action = expert.act()
         if expert.done:
@@ -669,7 +677,7 @@ def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float
         executed = action.copy()
         if action_noise:
             executed[:3] += kick.normal(0.0, action_noise, 3) * min(1.0, expert.goal_dist / NOISE_FADE)
-        obs, success, _ = env.step(executed)
+        obs, _, _ = env.step(executed)
     success = env.success()
     ep = {k: np.asarray(v) for k, v in frames.items()}
     ep["meta"] = {"instruction": env.task.instruction, "task": env.task.id, "suite": env.task.suite,
@@ -728,9 +736,8 @@ def load_demo(path: str | Path) -> dict:
         raise DemoFileError(f"{path}: no such demo file") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
         raise DemoFileError(f"{path}: corrupted or truncated demo file ({e}); delete it and "
-                            f"{path.parent}/index.json, then rerun the command that made the "
-                            f"folder (acvla.py train, or sim_tasks.py demos with the same --out, "
-                            f"--size, --episodes, --seed): only missing demos are made") from None
+                            f"{path.parent}/index.json and rerun the command that made the folder "
+                            f"with the same flags: only missing demos are made") from None
     T = len(ep["actions"])
     for k in DEMO_KEYS:
         if len(ep[k]) != T:
@@ -786,12 +793,11 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
                         raise RuntimeError(f"the expert failed {failed} episodes; the scene is broken")
                     continue
                 save_demo(path, ep)
-            if ep["meta"]["image_size"] != image_size:
-                raise DemoFileError(f"{path}: made at {ep['meta']['image_size']} px, asked for "
-                                    f"{image_size}; use another --out folder")
-            if ep["meta"].get("action_noise", 0.0) != action_noise:
-                raise DemoFileError(f"{path}: made with action noise {ep['meta'].get('action_noise', 0.0)}"
-                                    f" m, asked for {action_noise}; use another --out folder")
+            made = ep["meta"]["image_size"], ep["meta"].get("action_noise", 0.0)
+            if made != (image_size, action_noise):
+                raise DemoFileError(f"{path}: made at {made[0]} px with action noise {made[1]} m, "
+                                    f"asked for {image_size} px and {action_noise} m; use another "
+                                    f"--out folder")
             entries.append({"file": name, "task": task.id, "suite": task.suite, "seed": s,
                             "instruction": task.instruction, "steps": int(len(ep["actions"])),
                             "success": True})
@@ -805,7 +811,6 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
     if failed:
         log(f"expert failures skipped: {failed}")
     return entries
-
 
 
 # ----------------------------------------------------------------------------------------------
@@ -860,13 +865,15 @@ HELD_BELOW = 0.06   # m: a finger opening below this holds an object (fully open
 
 
 def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int = 10,
-            place_instruction: str | None = None, swap_after: int = 10) -> list[tuple[str, int]]:
+            place_instruction: str | None = None, swap_after: int = 10,
+            instruction: str | None = None) -> list[tuple[str, int]]:
     """One episode per seed -> TaskEnv.outcome() of each; `parallel` episodes in lockstep (the
-    policy runs batched, the envs in parallel). With place_instruction, an episode is told it
-    instead of the task's instruction once its fingers have been closed for swap_after steps."""
+    policy runs batched, the envs in parallel), told `instruction` (default: the task's). With
+    place_instruction, an episode is told it instead once its fingers have been closed for
+    swap_after steps."""
     pool = EnvPool(task_id, min(parallel, len(seeds)), policy.image_size)
     try:
-        instruction, results = get_task(task_id).instruction, []
+        instruction, results = instruction or get_task(task_id).instruction, []
         for g in range(0, len(seeds), parallel):
             group = seeds[g:g + parallel]
             obs = pool.run([lambda env, s=s: env.reset(s) for s in group])
@@ -906,10 +913,13 @@ def chance_level(suite: str) -> float:
 
 
 def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
-             log=print) -> dict:
+             paraphrased: bool = False, log=print) -> dict:
     """Success rates per suite (and per task, with the failures' outcomes), `episodes` per task
-    and evaluation seed; in_d / ood are the means over the training and OOD suites."""
-    res = {"episodes_per_seed": episodes, "seeds": list(seeds), "suites": {}}
+    and evaluation seed; in_d / ood are the means over the training and OOD suites.
+    paraphrased: every task is told paraphrase(task) instead of its instruction."""
+    told = {t.id: paraphrase(t) if paraphrased else t.instruction for t in all_tasks(suites)}
+    res = {"episodes_per_seed": episodes, "seeds": list(seeds), "suites": {},
+           "paraphrased": paraphrased}
     t0, n_done = time.time(), 0
     n_total = sum(len(TASKS[s]) for s in suites) * episodes * len(seeds)
     for suite in suites:
@@ -917,7 +927,8 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
         for seed in seeds:
             wins = []
             for task in TASKS[suite]:
-                outcomes = rollout(policy, task.id, eval_episode_seeds(task, episodes, seed))
+                outcomes = rollout(policy, task.id, eval_episode_seeds(task, episodes, seed),
+                                   instruction=told[task.id])
                 named = [o if k == 0 or o == "success" else f"{o} #{k + 1}" for o, k in outcomes]
                 per_episode.setdefault(task.id, []).extend(named)    # "no grasp #2": 2nd object
                 for why in named:
@@ -962,39 +973,6 @@ def format_table(results: dict[str, dict]) -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {100 * r['avg']:.1f} |")
     cells = [f"{100 * chance_level(k):.1f}" for k, _ in TABLE_COLUMNS]
     return "\n".join(lines + ["| chance | " + " | ".join(cells) + " | |"])
-
-
-def trained_place_instruction(task: Task) -> str:
-    """The instruction of the first training task of the same scene that places in this
-    one-step task's receptacle: words a policy was trained to follow for this place."""
-    if len(task.steps) != 1:
-        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
-    for t in all_tasks(TRAIN_SUITES):
-        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == task.steps[0][1]:
-            return t.instruction
-    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in "
-                     f"{task.steps[0][1]}")
-
-
-def swap_test(policy: BatchPolicy, suites=OOD_SUITES, episodes: int = 10, swap_after: int = 10,
-              log=print) -> dict:
-    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
-    its own instruction throughout, and told the trained instruction for its receptacle once the
-    object is held. -> {task id: outcome counts of both}."""
-    out = {}
-    for task in all_tasks(suites):
-        seeds, swapped_in = eval_episode_seeds(task, episodes), trained_place_instruction(task)
-        counts = {}
-        for name, place in (("own", None), ("swapped", swapped_in)):
-            outcomes = [o for o, _ in rollout(policy, task.id, seeds, place_instruction=place,
-                                              swap_after=swap_after)]
-            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
-        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
-        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
-        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
-            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
-            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
-    return out
 
 
 # ----------------------------------------------------------------------------------------------

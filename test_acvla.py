@@ -1552,15 +1552,34 @@ def test_rollout_swaps_the_instruction_once_the_fingers_have_stayed_closed():
     assert {words for words, _ in policy.told} == {task.instruction}
 
 
+def test_paraphrase_is_libero_other_phrasing_in_trained_words_and_evaluate_tells_it():
+    trained_words = {w for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES) for w in t.instruction.split()}
+    decompose = acvla.RuleDecomposer().decompose
+    for task in sim_tasks.all_tasks(sim_tasks.SUITES[:2] + sim_tasks.VAL_SUITES + sim_tasks.OOD_SUITES):
+        other = sim_tasks.paraphrase(task)
+        assert other != task.instruction and set(other.split()) <= trained_words
+        assert other.startswith("put " if task.instruction.startswith("pick up ") else "pick up ")
+        if task.scene == "goal":                     # no location words: the same sub-tasks
+            assert decompose(other) == decompose(task.instruction)
+    assert sim_tasks.paraphrase(sim_tasks.TASKS["goal_ood"][0]) == \
+        "pick up the red cube and place it in the tray"
+    with pytest.raises(ValueError, match="one pick-and-place"):
+        sim_tasks.evaluate(_ClosingPolicy(), ("goal_ood", "long"), episodes=1, paraphrased=True)
+    policy = _ClosingPolicy()
+    res = sim_tasks.evaluate(policy, ("object",), episodes=1, paraphrased=True, log=lambda *_: None)
+    assert res["paraphrased"] and {w for w, _ in policy.told} == \
+        {sim_tasks.paraphrase(sim_tasks.TASKS["object"][-1])}   # told the last task's paraphrase
+
+
 def test_trained_place_instruction_same_scene_same_receptacle():
     train = sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES)
     for task in sim_tasks.all_tasks(sim_tasks.OOD_SUITES):
-        trained = next(t for t in train if t.instruction == sim_tasks.trained_place_instruction(task))
+        trained = next(t for t in train if t.instruction == acvla.trained_place_instruction(task))
         assert trained.scene == task.scene and trained.steps[0][1] == task.steps[0][1]
-    assert sim_tasks.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
+    assert acvla.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
         "put the blue cylinder in the tray"
     with pytest.raises(ValueError, match="one pick-and-place"):
-        sim_tasks.trained_place_instruction(sim_tasks.TASKS["long"][0])
+        acvla.trained_place_instruction(sim_tasks.TASKS["long"][0])
 
 
 # ==============================================================================================
