@@ -161,7 +161,8 @@ class PolicyConfig:
         self.cnn_strides = tuple(self.cnn_strides)
         check(32 <= self.image_size <= 96, f"--image-size {self.image_size}",
               "use 32..96 px (or change cnn_strides)")
-        check(self.proprio in ("gripper", "full"), f"--proprio {self.proprio}", "gripper or full")
+        check(self.proprio in ("gripper", "height", "full"), f"--proprio {self.proprio}",
+              "gripper, height or full")
 
     @property
     def image_tokens(self) -> int:
@@ -210,7 +211,7 @@ class TrainConfig:
     recombine: float = 0.5
     """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
     proprio: str = "gripper"
-    """state the policy sees: 'gripper' (finger opening only) or 'full' (+ ee pose)"""
+    """state the policy sees: 'gripper' (finger opening only), 'height' (+ ee z) or 'full' (+ ee pose)"""
     state_noise: float = 0.2
     """std of Gaussian noise on the normalised state in training"""
     image_shift: int = 0
@@ -1338,13 +1339,14 @@ class Tokenizer:
 
 
 def policy_state(state: torch.Tensor, proprio: str) -> torch.Tensor:
-    """(B, 7) normalised state -> what the policy sees: with 'gripper', the ee pose is zeroed.
-    In a fixed layout the pose time-stamps a demo, and a policy that sees it replays the demo
-    instead of acting on the images (README, "Design choices")."""
+    """(B, 7) normalised state -> what the policy sees: with 'gripper', the ee pose is zeroed
+    ('height' keeps its z). In a fixed layout the pose time-stamps a demo, and a policy that sees
+    it replays the demo instead of acting on the images (README, "Design choices")."""
     if proprio == "full":
         return state
     keep = torch.zeros(state.shape[-1], dtype=state.dtype, device=state.device)
     keep[-1] = 1.0                                                         # the finger opening
+    keep[2] = float(proprio == "height")                                   # the ee height
     return state * keep
 
 
