@@ -211,7 +211,7 @@ class TrainConfig:
     recombine: float = 0.5
     """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
     proprio: str = "gripper"
-    """state the policy sees: 'gripper' (finger opening only), 'height' (+ ee z) or 'full' (+ ee pose)"""
+    """state the policy sees: 'gripper' (finger opening), 'height' (+ ee z), 'full' (+ ee pose)"""
     state_noise: float = 0.2
     """std of Gaussian noise on the normalised state in training"""
     image_shift: int = 0

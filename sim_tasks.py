@@ -14,8 +14,8 @@ per-episode jitter, as in LIBERO; README ("The benchmark") has the splits.
     python sim_tasks.py demos --out data/demos --episodes 20     # scripted expert demos
     python sim_tasks.py bench                          # env steps/s, expert success, demo cost
 
-The evaluation harness at the end (rollout, evaluate, the instruction swap) runs any policy with
-reset / act_batch / needs_images (BatchPolicy; acvla.Policy is one), its envs in parallel threads.
+The evaluation harness at the end (rollout, evaluate, paraphrase) runs any policy with reset /
+act_batch / needs_images (BatchPolicy; acvla.Policy is one), its envs in parallel threads.
 
 Conventions (used everywhere in this project):
     positions in metres in the world frame (table top at z = 0, +y away from the front camera),
