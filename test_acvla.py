@@ -1396,7 +1396,8 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
            (["train", "--image-size", "128"], "--image-size 128"),
            (["train", "--tiny", "--demos", str(_train_demos), "--out", str(tmp_path / "x")],
             "demos per task"),
-           (["eval", "--ckpt", ckpt, "--exec-steps", "0"], "--exec-steps 0")]
+           (["eval", "--ckpt", ckpt, "--exec-steps", "0"], "--exec-steps 0"),
+           (["eval", "--ckpt", ckpt, "--paraphrase", "--suites", "goal,long"], "long/0")]
     if not torch.cuda.is_available():
         bad.append((["eval", "--ckpt", ckpt, "--device", "cuda"], "no CUDA"))
     for argv, says in bad:
