@@ -90,6 +90,7 @@ RECEPTACLES = {
 OUTCOMES = ("success", "no grasp", "wrong object", "wrong receptacle", "still held", "dropped")
 DEMO_ACTION_NOISE = 0.006  # m, std of the expert's executed-motion perturbation in demos (run_expert)
 NOISE_FADE = 0.03         # m from a waypoint over which that perturbation fades to zero
+ARRIVAL_MIN, ARRIVAL_STEPS = 0.04, 4   # m, steps: the shortest arrival kick (run_expert), its length
 LIFTED = 0.03             # m above its resting height: the object counts as picked up
 SHELF_HALF = (0.045, 0.045, 0.01)   # the wooden shelf: a landmark low enough to carry over
 
@@ -654,14 +655,18 @@ class ScriptedExpert:
         return action
 
 
-def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float = 0.0) -> dict:
+def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float = 0.0,
+               arrival_kick: float = 0.0) -> dict:
     """One expert episode -> the episode dict of the demo format (see save_demo).
     action_noise (m, std per axis and step): DART (Laskey et al. 2017) kicks of the EXECUTED
     motion, while the recorded action stays the expert's reaction, so the demos show how to come
-    back to the path (README); the kicks fade within NOISE_FADE of a waypoint."""
+    back to the path (README); the kicks fade within NOISE_FADE of a waypoint.
+    arrival_kick (m): half the places get a push of ARRIVAL_MIN .. arrival_kick, against the
+    expert's pull, on arrival over the receptacle: the place comes back to it from every side."""
     obs = env.reset(seed)
     expert = ScriptedExpert(env, np.random.default_rng([seed, 1]))
-    kick = np.random.default_rng([seed, 2])
+    kick, arrive = np.random.default_rng([seed, 2]), np.random.default_rng([seed, 3])
+    kicked, push, left = set(), np.zeros(3), 0     # arrival kicks: legs seen, m per step, steps left
     keys = ("third", "wrist", "ee_pose", "gripper")
     frames = {k: [] for k in (*keys, "actions", "phase", "subtask")}
     while not expert.done and env.steps < env.max_steps:
@@ -677,13 +682,23 @@ def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float
         executed = action.copy()
         if action_noise:
             executed[:3] += kick.normal(0.0, action_noise, 3) * min(1.0, expert.goal_dist / NOISE_FADE)
+        if arrival_kick and expert.i % 8 == 4 and expert.goal_dist < NOISE_FADE \
+                and expert.i not in kicked:              # plan leg 4 of 8: over the receptacle
+            kicked.add(expert.i)
+            if arrive.uniform() < 0.5:
+                angle = arrive.uniform(0, 2 * np.pi)
+                push = arrive.uniform(ARRIVAL_MIN, arrival_kick) / ARRIVAL_STEPS \
+                    * np.array([np.cos(angle), np.sin(angle), 0.0])
+                left = ARRIVAL_STEPS
+        if left:
+            executed[:3] += push
+            left -= 1
         obs, _, _ = env.step(executed)
-    success = env.success()
     ep = {k: np.asarray(v) for k, v in frames.items()}
     ep["meta"] = {"instruction": env.task.instruction, "task": env.task.id, "suite": env.task.suite,
-                  "seed": int(seed), "image_size": env.image_size,
+                  "seed": int(seed), "image_size": env.image_size, "success": env.success(),
                   "subtasks": subtask_instructions(env.task), "phases": list(PHASES),
-                  "success": bool(success), "action_noise": float(action_noise)}
+                  "action_noise": float(action_noise), "arrival_kick": float(arrival_kick)}
     return ep
 
 
@@ -699,8 +714,8 @@ def run_expert(env: TaskEnv, seed: int, record: bool = True, action_noise: float
 #                                   (GRIPPER_OPEN = -1, GRIPPER_CLOSE = +1)
 #   phase     int8    (T,)          expert phase id, index into PHASES
 #   subtask   int8    (T,)          index of the ground-truth sub-task the step serves
-#   meta      str     ()            JSON: instruction, task, suite, seed, image_size,
-#                                   subtasks (list[str]), phases (list[str]), success (bool)
+#   meta      str     ()            JSON: instruction, task, suite, seed, image_size, success,
+#                                   subtasks, phases (lists of str), action_noise, arrival_kick (m)
 DEMO_KEYS = {"third": np.uint8, "wrist": np.uint8, "ee_pose": np.float32, "gripper": np.float32,
              "actions": np.float32, "phase": np.int8, "subtask": np.int8}
 
@@ -768,9 +783,12 @@ def load_demo_dir(folder: str | Path) -> list[dict]:
 
 
 def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, image_size: int = DEFAULT_IMAGE_SIZE,
-                   seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, log=print) -> list[dict]:
+                   seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, arrival_kick: float = 0.0,
+                   log=print) -> list[dict]:
     """Expert demos of every task of the suites into `out`, skipping files already there (an
     interrupted run resumes); seeds seed*100003 + task offset + i; failed episodes not saved."""
+    if arrival_kick and not ARRIVAL_MIN <= arrival_kick <= 0.2:
+        raise ValueError(f"arrival kick {arrival_kick} m: use 0 (off) or {ARRIVAL_MIN} .. 0.2 m")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = all_tasks(suites)
@@ -786,18 +804,17 @@ def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, ima
                 ep = load_demo(path)
             else:
                 env = env or TaskEnv(task, image_size)
-                ep = run_expert(env, s, action_noise=action_noise)
+                ep = run_expert(env, s, action_noise=action_noise, arrival_kick=arrival_kick)
                 if not ep["meta"]["success"]:
                     failed, s = failed + 1, s + 1
                     if failed > total // 10 + 5:
                         raise RuntimeError(f"the expert failed {failed} episodes; the scene is broken")
                     continue
                 save_demo(path, ep)
-            made = ep["meta"]["image_size"], ep["meta"].get("action_noise", 0.0)
-            if made != (image_size, action_noise):
-                raise DemoFileError(f"{path}: made at {made[0]} px with action noise {made[1]} m, "
-                                    f"asked for {image_size} px and {action_noise} m; use another "
-                                    f"--out folder")
+            made = tuple(ep["meta"].get(k, 0.0) for k in ("image_size", "action_noise", "arrival_kick"))
+            if made != (image_size, action_noise, arrival_kick):
+                raise DemoFileError(f"{path}: made with (px, action noise, arrival kick) {made}, asked for "
+                                    f"{(image_size, action_noise, arrival_kick)}; use another --out folder")
             entries.append({"file": name, "task": task.id, "suite": task.suite, "seed": s,
                             "instruction": task.instruction, "steps": int(len(ep["actions"])),
                             "success": True})
@@ -918,8 +935,7 @@ def evaluate(policy: BatchPolicy, suites=SUITES, episodes: int = 10, seeds=(0,),
     and evaluation seed; in_d / ood are the means over the training and OOD suites.
     paraphrased: every task is told paraphrase(task) instead of its instruction."""
     told = {t.id: paraphrase(t) if paraphrased else t.instruction for t in all_tasks(suites)}
-    res = {"episodes_per_seed": episodes, "seeds": list(seeds), "suites": {},
-           "paraphrased": paraphrased}
+    res = {"episodes_per_seed": episodes, "seeds": list(seeds), "suites": {}, "paraphrased": paraphrased}
     t0, n_done = time.time(), 0
     n_total = sum(len(TASKS[s]) for s in suites) * episodes * len(seeds)
     for suite in suites:
@@ -1043,8 +1059,7 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
             if out.returncode:
                 raise RuntimeError(f"the reference run failed: {out.stderr.strip()[-300:]}")
             result["reference_steps_per_s"] = float(out.stdout.split()[-1])
-            log(f"env, Mesa worker threads (reference): {result['reference_steps_per_s']:.0f} "
-                f"steps/s")
+            log(f"env, Mesa worker threads (reference): {result['reference_steps_per_s']:.0f} steps/s")
         result["env_steps_per_s"] = env_steps_per_s(task, image_size)
         log(f"env, one: {result['env_steps_per_s']:.0f} steps/s")
     physics = 1e3 / env_steps_per_s(task, image_size, render=False)
@@ -1060,8 +1075,7 @@ def bench(episodes: int = 50, image_size: int = DEFAULT_IMAGE_SIZE, suites=SUITE
             ok += ep["meta"]["success"]
             steps += len(ep["actions"])
         dt = (time.perf_counter() - t0) / episodes
-        result["tasks"][task.id] = {"success": ok / episodes, "mean_steps": steps / episodes,
-                                    "s_per_episode": dt}
+        result["tasks"][task.id] = {"success": ok / episodes, "mean_steps": steps / episodes, "s_per_episode": dt}
         log(f"{task.id:14s} expert success {ok}/{episodes}  {steps / episodes:5.1f} steps  "
             f"{dt * 1000:.0f} ms/episode")
         env.close()
@@ -1084,6 +1098,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seeds the episodes' layouts and kicks")
     s.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE,
                    help="m, DART perturbation of the executed motion (0 = clean demos)")
+    s.add_argument("--arrival-kick", type=float, default=0.0,
+                   help="m, half the places are pushed 4 cm .. this far off the receptacle (0 = off)")
     s = sub.add_parser("render", help="save both camera views of a task as PNG")
     s.add_argument("--task", default="goal/0", help="task id, e.g. goal/0 (see list)")
     s.add_argument("--out", default="scene.png", help="PNG path")
@@ -1115,7 +1131,7 @@ def main(argv=None) -> int:
                         print(f"  {t.id:14s} {t.instruction}")
         elif args.cmd == "demos":
             generate_demos(args.out, parse_suites(args.suites), args.episodes, args.size, args.seed,
-                           args.action_noise)
+                           args.action_noise, args.arrival_kick)
             print(f"wrote {args.out}/index.json")
         elif args.cmd == "render":
             render_task(args.task, args.out, args.size, args.seed)

@@ -150,8 +150,28 @@ def test_sim_dart_noise_moves_the_hand_not_the_labels(tmp_path):
     assert np.abs(moved[grasp]).max() < 0.002
     sim_tasks.generate_demos(tmp_path, ("goal",), episodes=1, image_size=16, action_noise=0.0,
                              log=lambda *_: None)
-    with pytest.raises(sim_tasks.DemoFileError, match="action noise"):
+    with pytest.raises(sim_tasks.DemoFileError, match="action noise, arrival kick"):
         sim_tasks.generate_demos(tmp_path, ("goal",), episodes=1, image_size=16, log=lambda *_: None)
+
+
+def test_sim_arrival_kick_pushes_the_hand_and_the_labels_point_back(tmp_path):
+    env = sim_tasks.TaskEnv("spatial/1", 16)          # front cube -> bowl
+    pushed = 0
+    for seed in range(8):
+        plain = sim_tasks.run_expert(env, seed, record=False, action_noise=0.0)
+        ep = sim_tasks.run_expert(env, seed, action_noise=0.0, arrival_kick=0.1)
+        assert ep["meta"]["success"] and ep["meta"]["arrival_kick"] == 0.1
+        if len(ep["actions"]) == len(plain["actions"]):
+            continue                                  # this place was not pushed
+        pushed += 1
+        moved = np.diff(ep["ee_pose"][:, :2], axis=0)  # executed, against the labels
+        push = np.flatnonzero(np.abs(moved - ep["actions"][:-1, :2]).max(1) > 0.01)
+        assert 0 < len(push) <= sim_tasks.ARRIVAL_STEPS
+        to_bowl = env.receptacle_pos("bowl")[:2] - ep["ee_pose"][push, :2]
+        assert (np.sum(ep["actions"][push, :2] * to_bowl, axis=1) > 0).all()
+    assert 0 < pushed < 8                             # about half the places
+    with pytest.raises(ValueError, match="arrival kick"):
+        sim_tasks.generate_demos(tmp_path, arrival_kick=0.01)
 
 
 def test_sim_grasp_holds_during_transport():
