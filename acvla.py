@@ -1794,9 +1794,10 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     check(set(per_task.values()) == {cfg.demos_per_task}, f"{folder}", f"holds "
           f"{sorted(set(per_task.values()))} demos per task, --demos-per-task is "
           f"{cfg.demos_per_task}; use another --demos folder")
-    if demos[0]["meta"].get("action_noise", 0.0) != sim_tasks.DEMO_ACTION_NOISE:
-        warnings.warn(f"{folder}: demos made with another action noise than the benchmark's "
-                      f"{sim_tasks.DEMO_ACTION_NOISE} m; expect other numbers than README's")
+    made = tuple(demos[0]["meta"].get(k, 0.0) for k in ("action_noise", "arrival_kick"))
+    if made != (sim_tasks.DEMO_ACTION_NOISE, sim_tasks.DEMO_ARRIVAL_KICK):
+        warnings.warn(f"{folder}: demos made with (action noise, arrival kick) {made} m, not the "
+                      f"benchmark's; expect other numbers than README's")
     subtasks = decompose_demos(demos, decomposer)
     alignments, fit = align_demos(demos, subtasks, cfg.align)
     ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)

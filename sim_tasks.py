@@ -90,7 +90,7 @@ RECEPTACLES = {
 OUTCOMES = ("success", "no grasp", "wrong object", "wrong receptacle", "still held", "dropped")
 DEMO_ACTION_NOISE = 0.006  # m, std of the expert's executed-motion perturbation in demos (run_expert)
 NOISE_FADE = 0.03         # m from a waypoint over which that perturbation fades to zero
-ARRIVAL_MIN, ARRIVAL_STEPS = 0.04, 4   # m, steps: the shortest arrival kick (run_expert), its length
+DEMO_ARRIVAL_KICK, ARRIVAL_MIN, ARRIVAL_STEPS = 0.1, 0.04, 4  # m, m, steps: arrival kicks (run_expert)
 LIFTED = 0.03             # m above its resting height: the object counts as picked up
 SHELF_HALF = (0.045, 0.045, 0.01)   # the wooden shelf: a landmark low enough to carry over
 
@@ -783,7 +783,7 @@ def load_demo_dir(folder: str | Path) -> list[dict]:
 
 
 def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, image_size: int = DEFAULT_IMAGE_SIZE,
-                   seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, arrival_kick: float = 0.0,
+                   seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, arrival_kick: float = DEMO_ARRIVAL_KICK,
                    log=print) -> list[dict]:
     """Expert demos of every task of the suites into `out`, skipping files already there (an
     interrupted run resumes); seeds seed*100003 + task offset + i; failed episodes not saved."""
@@ -1098,7 +1098,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seeds the episodes' layouts and kicks")
     s.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE,
                    help="m, DART perturbation of the executed motion (0 = clean demos)")
-    s.add_argument("--arrival-kick", type=float, default=0.0,
+    s.add_argument("--arrival-kick", type=float, default=DEMO_ARRIVAL_KICK,
                    help="m, half the places are pushed 4 cm .. this far off the receptacle (0 = off)")
     s = sub.add_parser("render", help="save both camera views of a task as PNG")
     s.add_argument("--task", default="goal/0", help="task id, e.g. goal/0 (see list)")

@@ -187,7 +187,8 @@ def test_sim_demo_round_trip_and_bad_files(tmp_path):
     assert len(entries) == 3
     eps = sim_tasks.load_demo_dir(tmp_path)
     ref = sim_tasks.run_expert(sim_tasks.TaskEnv("object/0", 16), entries[0]["seed"],
-                               action_noise=sim_tasks.DEMO_ACTION_NOISE)
+                               action_noise=sim_tasks.DEMO_ACTION_NOISE,
+                               arrival_kick=sim_tasks.DEMO_ARRIVAL_KICK)
     for key in sim_tasks.DEMO_KEYS:
         assert np.array_equal(eps[0][key], ref[key].astype(sim_tasks.DEMO_KEYS[key])), key
     assert eps[0]["meta"]["subtasks"] == ["pick up the yellow cube", "place it in the basket"]
