@@ -1219,6 +1219,17 @@ def _train_cfg(demos, out, **kw):
                                 **kw})
 
 
+def test_training_warns_on_demos_made_with_other_kicks(_train_demos, monkeypatch):
+    import sim_tasks
+    cfg, quiet = _train_cfg(_train_demos, "unused"), lambda *_: None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                 # the benchmark's own demos: no warning
+        acvla.prepare_dataset(cfg, acvla.RuleDecomposer(), log=quiet)
+    monkeypatch.setattr(sim_tasks, "DEMO_ARRIVAL_KICK", 0.0)   # as if the folder predated the kicks
+    with pytest.warns(UserWarning, match=r"\(action noise, arrival kick\) \(0.006, 0.1\)"):
+        acvla.prepare_dataset(cfg, acvla.RuleDecomposer(), log=quiet)
+
+
 def test_train_resume_continues_exactly(_train_demos, tmp_path):
     quiet = lambda *a, **k: None
     straight = acvla.train(_train_cfg(_train_demos, tmp_path / "a"), log=quiet)
