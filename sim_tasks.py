@@ -37,14 +37,13 @@ import zipfile
 import zlib
 import struct
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
     os.environ["MUJOCO_GL"] = "egl"  # headless default; set MUJOCO_GL yourself to override
-# Mesa's software rasteriser renders a 64 px image faster in the calling thread than with worker
-# threads (1.3x per env step here), and pixel for pixel the same
+# Mesa renders small images faster in the calling thread, pixel for pixel the same (README, Speed)
 os.environ.setdefault("LP_NUM_THREADS", "0")
 THREADED_GL = os.environ.get("MUJOCO_GL") in ("egl", "osmesa")   # contexts usable in any thread
 import mujoco  # noqa: E402  (after MUJOCO_GL is chosen)
@@ -90,7 +89,8 @@ RECEPTACLES = {
 OUTCOMES = ("success", "no grasp", "wrong object", "wrong receptacle", "still held", "dropped")
 DEMO_ACTION_NOISE = 0.006  # m, std of the expert's executed-motion perturbation in demos (run_expert)
 NOISE_FADE = 0.03         # m from a waypoint over which that perturbation fades to zero
-DEMO_ARRIVAL_KICK, ARRIVAL_MIN, ARRIVAL_STEPS = 0.1, 0.04, 4  # m, m, steps: arrival kicks (run_expert)
+DEMO_ARRIVAL_KICK = 0.1   # m, the longest push off the receptacle on arrival in demos (run_expert)
+ARRIVAL_MIN, ARRIVAL_STEPS = 0.04, 4   # m, steps: the shortest arrival kick, its length
 LIFTED = 0.03             # m above its resting height: the object counts as picked up
 SHELF_HALF = (0.045, 0.045, 0.01)   # the wooden shelf: a landmark low enough to carry over
 
