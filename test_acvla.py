@@ -1974,9 +1974,10 @@ def test_piper_watchdog_policy_stall_holds_measured_pose():
         tip = arm.tip()
         arm.move_to_pose(tip + np.array([0.01, 0, 0, 0, 0, 0]))
         assert _piper_wait(lambda: arm.hold_reason, 2.0) and "no command" in arm.hold_reason
-        # the hold is a second pose group: the measured flange pose at the moment of the trip
+        # the hold is a second pose group (sent just after hold_reason is set): the measured pose
+        assert _piper_wait(lambda: len(_piper_sent(bus, 0x152)) == 2, 2.0)
         xy = [piper.Frame(0x2A2, f.data) for f in _piper_sent(bus, 0x152)]
-        assert len(xy) == 2 and piper.decode(xy[1]).values == pytest.approx(tuple(arm.state().ee_pose[:2]), abs=1e-3)
+        assert piper.decode(xy[1]).values == pytest.approx(tuple(arm.state().ee_pose[:2]), abs=1e-3)
         with pytest.raises(piper.SafetyError, match="holding"):
             arm.move_to_pose(tip)
 
