@@ -2,6 +2,8 @@
 opening below sim_tasks.HELD_BELOW), as half the place samples were in training: does the place
 go better without the wrist view?  From the repository root:
     python results/arrival/held_mask.py CKPT OUT.json
+The committed results were made with OMP_NUM_THREADS=1 and re-run identically; with 2 threads
+the successes were the same and a few failures changed kind.
 """
 import collections
 import json
