@@ -1917,8 +1917,10 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     logf = open(out / "train_log.jsonl", "a") if rank == 0 else None
     model.train()
     done, stop = start, []
-    if threading.current_thread() is threading.main_thread():   # Ctrl-C ends the step first
-        old_handler = signal.signal(signal.SIGINT, lambda *_: stop.append(True))
+    handlers = {}                             # Ctrl-C or a kill ends the step first
+    if threading.current_thread() is threading.main_thread():
+        handlers = {s: signal.signal(s, lambda *_: stop.append(True))
+                    for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         for step in range(start, min(cfg.steps, stop_at or cfg.steps)):
             noise.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)  # state, mask, tau, eps
@@ -1956,8 +1958,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                     f"--resume to continue exactly")
                 raise KeyboardInterrupt
     finally:
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, old_handler)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
         if logf:
             logf.close()
         if world > 1:
@@ -2472,6 +2474,11 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
     return res
 
 
+def trained_and_evaluated_args(args: tuple) -> dict:
+    """trained_and_evaluated(*args), for a process pool's imap."""
+    return trained_and_evaluated(*args)
+
+
 def summarise_row(per_seed: list[dict]) -> dict:
     """evaluate() results of one row, one per seed -> means, per-seed values, 95% intervals."""
     out = {}
@@ -2671,29 +2678,27 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
     calls = [(row_config(row, seed), episodes, "both", sim_tasks.SUITES,
               functools.partial(print, f"[{row} seed {seed}]") if jobs > 1 else log)
              for seed, row in work]
-    pool = None
+    pool, runs = None, (trained_and_evaluated(*c) for c in calls)
     if jobs > 1:
         # rows side by side in processes of cores / jobs threads each: on a small CPU that gets
         # more samples/s out of it than one run on every core (README, "Speed")
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
         ensure_demos(base, log)                       # once, before the runs share the folder
         threads = max(1, torch.get_num_threads() // jobs)
-        pool = ProcessPoolExecutor(jobs, multiprocessing.get_context("spawn"),
-                                   torch.set_num_threads, (threads,))
-        runs = pool.map(trained_and_evaluated, *zip(*calls))
-    else:
-        runs = (trained_and_evaluated(*c) for c in calls)
+        pool = multiprocessing.get_context("spawn").Pool(jobs, torch.set_num_threads, (threads,))
+        runs = pool.imap(trained_and_evaluated_args, calls)
     per_row: dict[str, list[dict]] = {}
-    for i, ((seed, row), res) in enumerate(zip(work, runs)):
-        log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
-            f"{time.time() - t0:.0f}s so far]")
-        per_row.setdefault(row, []).append(res)
-        summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
-        summary["claims"] = ablation_claims(summary["rows"])
-        save()
-    if pool:
-        pool.shutdown()
+    try:
+        for i, ((seed, row), res) in enumerate(zip(work, runs)):
+            log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
+                f"{time.time() - t0:.0f}s so far]")
+            per_row.setdefault(row, []).append(res)
+            summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
+            summary["claims"] = ablation_claims(summary["rows"])
+            save()
+    finally:       # done, Ctrl-C or a kill: no worker outlives us (each ends its step, saves)
+        if pool:
+            pool.terminate()
     for row in [r for r in view_rows if r in rows]:
         by_view = {"both": per_row[row]}
         for view in ("no_third", "no_wrist"):
@@ -3168,4 +3173,5 @@ def add_experiment_commands(sub) -> None:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, signal.default_int_handler)   # a kill stops as Ctrl-C does
     sys.exit(main())

@@ -1446,7 +1446,8 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
     assert any("held an earlier run" in str(line) for line in logs)
 
 
-def test_cli_ctrl_c_in_training_saves_and_says_how_to_resume(_train_demos, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cli_ctrl_c_or_kill_in_training_saves_and_says_how_to_resume(_train_demos, tmp_path, sig):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "acvla.py", "train", "--tiny", "--demos",
                           str(_train_demos), "--demos-per-task", "1", "--steps", "100000",
@@ -1455,12 +1456,45 @@ def test_cli_ctrl_c_in_training_saves_and_says_how_to_resume(_train_demos, tmp_p
     deadline = time.time() + 120
     while time.time() < deadline and not (p.stdout.readline() or "step").startswith("step"):
         pass                                                  # the first progress line
-    p.send_signal(signal.SIGINT)
+    p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 130, stderr[-2000:]
     assert "--resume to continue" in stdout and "Traceback" not in stderr
     step = acvla.load_checkpoint(out / "checkpoint.pt")["step"]
     assert step >= 5 and f"interrupted at step {step}" in stdout
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads children from /proc")
+def test_ablate_jobs_interrupted_leaves_no_worker_running(_train_demos, tmp_path):
+    """Ctrl-C (or a kill) of `ablate --jobs 2`: both workers save their step and end with it."""
+    code = (f"import acvla; acvla.ablate(acvla.TrainConfig(**{{**acvla.TINY, 'demos': {str(_train_demos)!r}, "
+            f"'demos_per_task': 1, 'steps': 100000, 'log_every': 5}}), rows=('raw', 'raw+sub'), "
+            f"jobs=2, root={str(tmp_path)!r}, results={str(tmp_path)!r})")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline, started = time.time() + 120, set()
+    while time.time() < deadline and len(started) < 2:
+        line = p.stdout.readline()                    # "[raw seed 0] step 5/100000 ..."
+        if " step " in line:
+            started.add(line.split("]")[0])
+    children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
+
+    def running(pid):
+        stat = Path(f"/proc/{pid}/stat")
+        return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    try:
+        p.send_signal(signal.SIGINT)                  # to the parent alone, as a kill would be
+        stdout, stderr = p.communicate(timeout=60)
+        assert "KeyboardInterrupt" in stderr and len(started) == 2, stderr[-2000:]
+        while time.time() < deadline and any(map(running, children)):
+            time.sleep(0.1)
+        assert not any(map(running, children))
+    finally:                                          # a failure leaves nothing training
+        for pid in [p.pid, *children]:
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+    for row in ("raw", "raw+sub"):
+        assert acvla.load_checkpoint(tmp_path / row / "seed0" / "checkpoint.pt")["step"] >= 5
 
 
 def test_ddp_two_cpu_processes(_train_demos, tmp_path):
