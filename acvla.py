@@ -206,7 +206,7 @@ class TrainConfig:
     """r, share of sub-task samples in every batch (0 = raw demos only, 1 = sub-tasks only)"""
     mask: bool = True
     """hide the wrist view of place-phase samples in training (sec. 3.3); --no-mask: raw"""
-    mask_prob: float = 0.5
+    mask_prob: float = 0.25
     """chance that a place-phase sample is masked (README: why not 1)"""
     recombine: float = 0.5
     """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
@@ -1714,6 +1714,8 @@ def recipe(train_config: TrainConfig | dict) -> dict:
     """The settings that make the weights: what --resume and the ablation's reuse compare."""
     d = asdict(train_config) if isinstance(train_config, TrainConfig) else dict(train_config)
     d = {**BEFORE_FLAG, **d}
+    if not d.get("mask", True):
+        d.pop("mask_prob", None)       # unused without the mask: the same weights
     return {k: v for k, v in d.items() if k not in NOT_WEIGHTS}
 
 

@@ -766,6 +766,12 @@ def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
     np.testing.assert_array_equal(plain.samples[:, [0, 1, 3, 4]], ds.samples[:, [0, 1, 3, 4]])
 
 
+def test_recipe_ignores_the_mask_share_when_nothing_is_masked():
+    off = acvla.recipe(acvla.TrainConfig(mask=False))
+    assert acvla.recipe(acvla.TrainConfig(mask=False, mask_prob=0.5)) == off  # raw's runs reused
+    assert acvla.recipe(acvla.TrainConfig(mask_prob=0.5)) != acvla.recipe(acvla.TrainConfig())
+
+
 def test_data_collate_returns_the_batch_contract():
     demo, ds = _data_small_dataset(horizon=8)
     rows = np.array([0, 1, 70, len(ds) - 1])
