@@ -1472,7 +1472,7 @@ def test_cli_ctrl_c_or_kill_in_training_saves_and_says_how_to_resume(_train_demo
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads children from /proc")
 def test_ablate_jobs_interrupted_leaves_no_worker_running(_train_demos, tmp_path):
-    """Ctrl-C (or a kill) of `ablate --jobs 2`: both workers save their step and end with it."""
+    """An interrupt sent to `ablate --jobs 2` alone: both workers save their step and end too."""
     code = (f"import acvla; acvla.ablate(acvla.TrainConfig(**{{**acvla.TINY, 'demos': {str(_train_demos)!r}, "
             f"'demos_per_task': 1, 'steps': 100000, 'log_every': 5}}), rows=('raw', 'raw+sub'), "
             f"jobs=2, root={str(tmp_path)!r}, results={str(tmp_path)!r})")
@@ -1489,7 +1489,7 @@ def test_ablate_jobs_interrupted_leaves_no_worker_running(_train_demos, tmp_path
         stat = Path(f"/proc/{pid}/stat")
         return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
     try:
-        p.send_signal(signal.SIGINT)                  # to the parent alone, as a kill would be
+        p.send_signal(signal.SIGINT)                  # to the parent alone, as `kill -INT PID`
         stdout, stderr = p.communicate(timeout=60)
         assert "KeyboardInterrupt" in stderr and len(started) == 2, stderr[-2000:]
         while time.time() < deadline and any(map(running, children)):
