@@ -2680,7 +2680,7 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
     calls = [(row_config(row, seed), episodes, "both", sim_tasks.SUITES,
               functools.partial(print, f"[{row} seed {seed}]") if jobs > 1 else log)
              for seed, row in work]
-    pool, runs = None, (trained_and_evaluated(*c) for c in calls)
+    pool = None
     if jobs > 1:
         # rows side by side in processes of cores / jobs threads each: on a small CPU that gets
         # more samples/s out of it than one run on every core (README, "Speed")
@@ -2689,6 +2689,8 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         threads = max(1, torch.get_num_threads() // jobs)
         pool = multiprocessing.get_context("spawn").Pool(jobs, torch.set_num_threads, (threads,))
         runs = pool.imap(trained_and_evaluated_args, calls)
+    else:
+        runs = (trained_and_evaluated(*c) for c in calls)
     per_row: dict[str, list[dict]] = {}
     try:
         for i, ((seed, row), res) in enumerate(zip(work, runs)):

@@ -1,11 +1,10 @@
 """Validation rollouts with the wrist view hidden at inference while the fingers hold (gripper
-opening below sim_tasks.HELD_BELOW), as half the place samples were in training: does the place
-go better without the wrist view?  From the repository root:
+opening below sim_tasks.HELD_BELOW), as the masked place samples were in training: does the
+place go better without the wrist view?  From the repository root:
     python results/arrival/held_mask.py CKPT OUT.json
 The committed results were made with OMP_NUM_THREADS=1 and re-run identically; with 2 threads
 the successes were the same and a few failures changed kind.
 """
-import collections
 import json
 import sys
 from pathlib import Path
@@ -17,7 +16,7 @@ import acvla  # noqa: E402
 import sim_tasks  # noqa: E402
 
 ckpt, out = sys.argv[1], sys.argv[2]
-policy, res = acvla.load_policy(ckpt, "cpu"), {}
+policy = acvla.load_policy(ckpt, "cpu")
 predict, sample = policy.predict_chunks, policy.model.sample_actions
 held = []                                   # (B,) bool of the chunk being predicted
 
@@ -32,13 +31,5 @@ def sample_actions(third, wrist, state, tokens, noise, mask):
 
 
 policy.predict_chunks, policy.model.sample_actions = predict_chunks, sample_actions
-for suite in sim_tasks.VAL_SUITES:
-    for task in sim_tasks.TASKS[suite]:
-        seeds = sim_tasks.eval_episode_seeds(task, 20, 0)
-        counts = collections.Counter(o for o, _ in sim_tasks.rollout(policy, task.id, seeds))
-        res[task.id] = {"outcomes": dict(counts), "success": counts["success"] / 20}
-        print(task.id, dict(counts), flush=True)
-for suite in sim_tasks.VAL_SUITES:
-    rates = [r["success"] for k, r in res.items() if k.startswith(suite + "/")]
-    print(f"{suite} {100 * sum(rates) / len(rates):.1f}%")
+res = sim_tasks.evaluate(policy, sim_tasks.VAL_SUITES, 20)
 Path(out).write_text(json.dumps(res, indent=1))
