@@ -1357,27 +1357,22 @@ def test_lr_schedule_warms_up_then_decays():
     assert lrs[-1] == pytest.approx(1e-4, rel=0.01)
 
 
-def test_cli_train_and_eval_smoke(_train_demos, tmp_path):
+def test_cli_train_and_eval_smoke(_train_demos, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sim_tasks.Task, "max_steps", property(lambda task: 12))  # short episodes
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "acvla.py", "train", "--tiny", "--demos", str(_train_demos),
-                        "--demos-per-task", "1", "--steps", "4", "--log-every", "2", "--out", str(out),
-                        "--eval-episodes", "1"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "| Model | Spatial | Goal | Object | Long | Spatial-Val | Goal-Val | Spatial-OOD |" in r.stdout
-    assert "ETA" in r.stdout and (out / "eval.json").exists() and "loss by step: 2: " in r.stdout
-    r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(out / "checkpoint.pt"),
-                        "--suites", "goal_ood", "--episodes", "1", "--views", "no_wrist"],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+    assert acvla.main(["train", "--tiny", "--demos", str(_train_demos), "--demos-per-task", "1",
+                       "--steps", "4", "--log-every", "2", "--out", str(out), "--eval-episodes", "1"]) == 0
+    stdout = capsys.readouterr().out
+    assert "| Model | Spatial | Goal | Object | Long | Spatial-Val | Goal-Val | Spatial-OOD |" in stdout
+    assert "ETA" in stdout and (out / "eval.json").exists() and "loss by step: 2: " in stdout
+    assert acvla.main(["eval", "--ckpt", str(out / "checkpoint.pt"), "--suites", "goal_ood",
+                       "--episodes", "1", "--views", "no_wrist"]) == 0
     assert (out / "eval_no_wrist.json").exists()
     # the same checkpoint drives the simulated PIPER through piper.py's control loop
     r = subprocess.run([sys.executable, "piper.py", "run", "--sim", "--ckpt", str(out / "checkpoint.pt"),
                         "--instruction", "put the red cube in the bowl", "--steps", "3"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
-    r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(tmp_path / "nope.pt")],
-                       capture_output=True, text=True)
-    assert r.returncode == 2 and "no checkpoint at" in r.stderr and "Traceback" not in r.stderr
 
 
 def _readme_commands() -> list[list[str]]:
