@@ -2173,7 +2173,7 @@ def print_alignment_report(demos: list[dict], subtasks: list, alignments: list[A
 
 def field_docs(cls) -> dict[str, str]:
     """The docstring under each dataclass field: the one place a flag is documented. The class is
-    cut out of its file by hand: inspect.getsource parses the whole file, 0.15 s per class."""
+    cut out of its file here because inspect.getsource parses the whole file once per class."""
     source = Path(inspect.getsourcefile(cls)).read_text()
     body = re.search(rf"^class {cls.__name__}\b.*?(?=^\S|\Z)", source, re.M | re.S).group()
     return dict(re.findall(r"^    (\w+): [^\n]*\n    \"\"\"(.+?)\"\"\"", body, re.M))
