@@ -85,6 +85,7 @@ RECEPTACLES = {
     "bowl":   ("in", 0.042, (0.95, 0.55, 0.45, 1)),
     "tray":   ("in", 0.048, (0.25, 0.25, 0.3, 1)),
     "basket": ("in", 0.052, (0.65, 0.45, 0.2, 1)),
+    "mat":    ("on", 0.045, (0.2, 0.5, 0.55, 1)),
 }
 OUTCOMES = ("success", "no grasp", "wrong object", "wrong receptacle", "still held", "dropped")
 DEMO_ACTION_NOISE = 0.006  # m, std of the expert's executed-motion perturbation in demos (run_expert)
@@ -119,22 +120,24 @@ SCENES = {
     # Four identical red cubes told apart by where they stand (LIBERO-Spatial); a cube between
     # two receptacles sits on their y axis, as the fingers close along x.
     "spatial": (
-        Item("shelf", "shelf", (0.0, 0.12), phrase="the wooden shelf"),
-        _obj("cube_on_shelf", (0.0, 0.12), "red", "cube", "the red cube on the wooden shelf"),
-        _obj("cube_front", (0.0, 0.0), "red", "cube", "the red cube in front of the wooden shelf"),
+        Item("shelf", "shelf", (0.0, 0.085), phrase="the wooden shelf"),
+        _obj("cube_on_shelf", (0.0, 0.085), "red", "cube", "the red cube on the wooden shelf"),
+        _obj("cube_behind", (0.0, 0.175), "red", "cube", "the red cube behind the wooden shelf"),
+        _obj("cube_front", (0.0, -0.01), "red", "cube", "the red cube in front of the wooden shelf"),
         _obj("cube_left", (-0.13, 0.0575), "red", "cube", "the red cube between the plate and the bowl"),
         _obj("cube_right", (0.13, 0.055), "red", "cube", "the red cube between the tray and the basket"),
         _rec("plate", (-0.13, 0.16)), _rec("bowl", (-0.13, -0.045)),
-        _rec("tray", (0.13, 0.16)), _rec("basket", (0.13, -0.05)),
+        _rec("tray", (0.13, 0.16)), _rec("basket", (0.13, -0.05)), _rec("mat", (0.0, -0.1)),
     ),
-    # Distinct objects in a column, receptacles in two columns beside it (LIBERO-Goal).
+    # Distinct objects in a column and between the receptacles (LIBERO-Goal).
     "goal": (
-        _obj("red_cube", (0.0, -0.07), "red", "cube"),
-        _obj("blue_cylinder", (0.0, 0.01), "blue", "cylinder"),
-        _obj("green_block", (0.0, 0.09), "green", "block"),
-        _obj("yellow_cube", (0.0, 0.17), "yellow", "cube"),
+        _obj("red_cube", (0.0, -0.005), "red", "cube"),
+        _obj("blue_cylinder", (0.0, 0.075), "blue", "cylinder"),
+        _obj("green_block", (0.0, 0.155), "green", "block"),
+        _obj("yellow_cube", (-0.13, 0.06), "yellow", "cube"),
+        _obj("orange_cylinder", (0.13, 0.055), "orange", "cylinder"),
         _rec("plate", (-0.13, -0.03)), _rec("bowl", (-0.13, 0.15)),
-        _rec("tray", (0.13, -0.04)), _rec("basket", (0.13, 0.15)),
+        _rec("tray", (0.13, -0.04)), _rec("basket", (0.13, 0.15)), _rec("mat", (0.0, -0.1)),
     ),
     # Several objects, one basket (LIBERO-Object).
     "object": (
@@ -222,24 +225,19 @@ def _suite(suite, scene, combos, style):
     return tuple(_pick_place(suite, i, scene, o, r, style) for i, (o, r) in enumerate(combos))
 
 
-# Each scene's (start, receptacle) pairs split four ways (README, "The benchmark"): train,
-# val (every choice), ood (the test, once per final model), HELD_OUT (never used here).
-SPLITS = {
-    "spatial": {"train": [("cube_on_shelf", "plate"), ("cube_front", "bowl"), ("cube_left", "tray"),
-                          ("cube_right", "basket"), ("cube_on_shelf", "tray"), ("cube_front", "basket")],
-                "val": [("cube_on_shelf", "bowl"), ("cube_front", "tray"), ("cube_left", "basket"),
-                        ("cube_right", "plate")],
-                "ood": [("cube_on_shelf", "basket"), ("cube_front", "plate"), ("cube_left", "bowl"),
-                        ("cube_right", "tray")]},
-    "goal": {"train": [("red_cube", "bowl"), ("blue_cylinder", "tray"), ("green_block", "plate"),
-                       ("yellow_cube", "basket"), ("red_cube", "plate"), ("blue_cylinder", "basket")],
-             "val": [("blue_cylinder", "plate"), ("green_block", "tray"), ("yellow_cube", "bowl"),
-                     ("red_cube", "basket")],
-             "ood": [("red_cube", "tray"), ("blue_cylinder", "bowl"), ("green_block", "basket"),
-                     ("yellow_cube", "plate")]},
-}
-HELD_OUT = {"spatial": [("cube_left", "plate"), ("cube_right", "bowl")],
-            "goal": [("green_block", "bowl"), ("yellow_cube", "tray")]}
+# Each scene's (start, receptacle) pairs split four ways by the diagonals of a Latin square:
+# start i goes to receptacle (i + d) % 5. Diagonals 0 and 1 train (each start to two receptacles,
+# each receptacle from two starts), 2 is val (every choice), 3 ood (the test, once per final
+# model), 4 HELD_OUT (never used here). README, "The benchmark".
+STARTS = {"spatial": ("cube_on_shelf", "cube_front", "cube_left", "cube_right", "cube_behind"),
+          "goal": ("red_cube", "blue_cylinder", "green_block", "yellow_cube", "orange_cylinder")}
+TARGETS = {"spatial": ("plate", "bowl", "tray", "basket", "mat"),
+           "goal": ("bowl", "tray", "plate", "basket", "mat")}
+DIAGONALS = {"train": (0, 1), "val": (2,), "ood": (3,), "held_out": (4,)}
+SPLITS = {scene: {split: [(start, TARGETS[scene][(i + d) % 5]) for d in ds for i, start in enumerate(STARTS[scene])]
+                  for split, ds in DIAGONALS.items() if split != "held_out"} for scene in STARTS}
+HELD_OUT = {scene: [(start, TARGETS[scene][(i + 4) % 5]) for i, start in enumerate(STARTS[scene])]
+            for scene in STARTS}
 STYLE = {"spatial": "pick", "goal": "put"}   # how each scene's instructions are phrased
 TASKS: dict[str, tuple[Task, ...]] = {
     **{scene: _suite(scene, scene, SPLITS[scene]["train"], STYLE[scene]) for scene in SPLITS},
@@ -297,7 +295,7 @@ def parse_suites(text: str) -> tuple[str, ...]:
 # are coupled by a joint equality and driven by one position actuator with a force limit whose
 # closed target (0) lies past any object, so it keeps squeezing; condim 4, friction 1.5, elliptic
 # cones, impratio 10 and the implicitfast integrator keep the contact from creeping.
-FLOOR_TOP = {"plate": 0.008, "bowl": 0.006, "tray": 0.006, "basket": 0.006}  # m, where objects rest
+FLOOR_TOP = {"plate": 0.008, "bowl": 0.006, "tray": 0.006, "basket": 0.006, "mat": 0.004}  # m, where objects rest
 SHELF_TOP = 2 * SHELF_HALF[2]
 FINGER_TRAVEL = MAX_OPENING / 2           # m per finger
 
@@ -307,6 +305,8 @@ def _receptacle_xml(item: Item) -> str:
     floor = FLOOR_TOP[kind]
     if kind == "plate":
         geoms = [f'<geom type="cylinder" size="0.045 {floor / 2}" pos="0 0 {floor / 2}" rgba="{rgba}"/>']
+    elif kind == "mat":   # a flat square
+        geoms = [f'<geom type="box" size="0.05 0.05 {floor / 2}" pos="0 0 {floor / 2}" rgba="{rgba}"/>']
     elif kind == "bowl":  # a disc and a ring of 10 wall segments
         geoms = [f'<geom type="cylinder" size="0.045 {floor / 2}" pos="0 0 {floor / 2}" rgba="{rgba}"/>']
         for k in range(10):

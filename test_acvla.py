@@ -58,7 +58,8 @@ def test_sim_splits_are_honest():
         assert len(sim_tasks.HELD_OUT[scene]) >= 2
         train = split["train"]
         assert {s for s, _ in train} == starts and {r for _, r in train} == recs
-        assert any(sum(r == rec for _, r in train) > 1 for rec in recs)   # two starts, one target
+        assert all(sum(r == rec for _, r in train) == 2 for rec in recs)   # each from two starts
+        assert all(sum(s == start for s, _ in train) == 2 for start in starts)   # each to two
     train = [c for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES) for c in _sim_components(t)]
     picks, places = {p for p, _ in train}, {r for _, r in train}
     for task in sim_tasks.all_tasks(sim_tasks.VAL_SUITES + sim_tasks.OOD_SUITES):
@@ -207,13 +208,13 @@ def test_sim_demo_round_trip_and_bad_files(tmp_path):
 def test_sim_bad_names_and_sizes_give_clear_errors():
     with pytest.raises(ValueError, match="choose from spatial, goal"):
         sim_tasks.get_task("kitchen/0")
-    with pytest.raises(ValueError, match=r"goal/0 \.\. goal/5"):
-        sim_tasks.get_task("goal/9")
+    with pytest.raises(ValueError, match=r"goal/0 \.\. goal/9"):
+        sim_tasks.get_task("goal/10")
     with pytest.raises(ValueError, match="image size"):
         sim_tasks.TaskEnv("goal/0", image_size=3)
     with pytest.raises(ValueError, match="unknown suite 'nope'"):
         sim_tasks.parse_suites("goal,nope")
-    r = subprocess.run([sys.executable, "sim_tasks.py", "render", "--task", "goal/7"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "sim_tasks.py", "render", "--task", "goal/10"], capture_output=True, text=True)
     assert r.returncode == 2 and "error: unknown task" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -1632,7 +1633,7 @@ def test_paraphrase_is_libero_other_phrasing_in_trained_words_and_evaluate_tells
         if task.scene == "goal":                     # no location words: the same sub-tasks
             assert decompose(other) == decompose(task.instruction)
     assert sim_tasks.paraphrase(sim_tasks.TASKS["goal_ood"][0]) == \
-        "pick up the red cube and place it in the tray"
+        "pick up the red cube and place it in the basket"
     with pytest.raises(ValueError, match="one pick-and-place"):
         sim_tasks.evaluate(_ClosingPolicy(), ("goal_ood", "long"), episodes=1, paraphrased=True)
     policy = _ClosingPolicy()
@@ -1647,7 +1648,7 @@ def test_trained_place_instruction_same_scene_same_receptacle():
         trained = next(t for t in train if t.instruction == acvla.trained_place_instruction(task))
         assert trained.scene == task.scene and trained.steps[0][1] == task.steps[0][1]
     assert acvla.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
-        "put the blue cylinder in the tray"
+        "put the yellow cube in the basket"
     with pytest.raises(ValueError, match="one pick-and-place"):
         acvla.trained_place_instruction(sim_tasks.TASKS["long"][0])
 
