@@ -2137,8 +2137,11 @@ def test_piper_guard_a_rate_change_cannot_speed_the_arm_up():
         steps = int(rate * 0.3)  # 0.3 s at each rate, the policy pushing as hard as it can
         cfg = piper.RunConfig(rate_hz=rate, max_speed_m_s=0.1, speed_pct=100)
         policy, sim, arm, bus, done = _piper_run([0.0, 0.025, 0.0, 0, 0, 0, -1], steps=steps, cfg=cfg)
-        moved[rate] = abs(float(policy.obs[-1]["ee_pose"][1] - policy.obs[0]["ee_pose"][1]))
-    assert moved[10.0] == pytest.approx(moved[40.0], abs=0.012) and moved[40.0] <= 0.1 * 0.3 + 1e-3
+        # where the simulated arm settled, not the last observation: feedback may lag on a busy CPU
+        end = piper.base_to_world(piper.tip_to_flange(sim.pose, -piper.TOOL_M), cfg.world_yaw_rad,
+                                  np.asarray(cfg.world_origin_m))
+        moved[rate] = abs(float(end[1] - policy.obs[0]["ee_pose"][1]))
+    assert moved[10.0] == pytest.approx(moved[40.0], abs=0.003) and moved[40.0] <= 0.1 * 0.3 + 1e-3
 
 
 def test_piper_guard_held_target_does_not_drift_with_a_steady_tracking_error():
