@@ -117,7 +117,7 @@ def _rec(name, xy):
 
 # The scenes: one fixed layout per suite family, as in LIBERO. The front camera looks along +y.
 SCENES = {
-    # Four identical red cubes told apart by where they stand (LIBERO-Spatial); a cube between
+    # Five identical red cubes told apart by where they stand (LIBERO-Spatial); a cube between
     # two receptacles sits on their y axis, as the fingers close along x.
     "spatial": (
         Item("shelf", "shelf", (0.0, 0.085), phrase="the wooden shelf"),
@@ -234,7 +234,8 @@ STARTS = {"spatial": ("cube_on_shelf", "cube_front", "cube_left", "cube_right", 
 TARGETS = {"spatial": ("plate", "bowl", "tray", "basket", "mat"),
            "goal": ("bowl", "tray", "plate", "basket", "mat")}
 DIAGONALS = {"train": (0, 1), "val": (2,), "ood": (3,), "held_out": (4,)}
-SPLITS = {scene: {split: [(start, TARGETS[scene][(i + d) % 5]) for d in ds for i, start in enumerate(STARTS[scene])]
+SPLITS = {scene: {split: [(start, TARGETS[scene][(i + d) % 5])
+                          for d in ds for i, start in enumerate(STARTS[scene])]
                   for split, ds in DIAGONALS.items() if split != "held_out"} for scene in STARTS}
 HELD_OUT = {scene: [(start, TARGETS[scene][(i + 4) % 5]) for i, start in enumerate(STARTS[scene])]
             for scene in STARTS}
