@@ -225,10 +225,9 @@ def _suite(suite, scene, combos, style):
     return tuple(_pick_place(suite, i, scene, o, r, style) for i, (o, r) in enumerate(combos))
 
 
-# Each scene's (start, receptacle) pairs split four ways by the diagonals of a Latin square:
-# start i goes to receptacle (i + d) % 5. Diagonals 0 and 1 train (each start to two receptacles,
-# each receptacle from two starts), 2 is val (every choice), 3 ood (the test, once per final
-# model), 4 HELD_OUT (never used here). README, "The benchmark".
+# Pairs split by Latin diagonal d (start i -> receptacle (i + d) % 5; README, "The benchmark"):
+# 0-1 train (each start to two receptacles, each receptacle from two starts), 2 val (every
+# choice), 3 ood (the test, once per final model), 4 HELD_OUT (never used here).
 STARTS = {"spatial": ("cube_on_shelf", "cube_front", "cube_left", "cube_right", "cube_behind"),
           "goal": ("red_cube", "blue_cylinder", "green_block", "yellow_cube", "orange_cylinder")}
 TARGETS = {"spatial": ("plate", "bowl", "tray", "basket", "mat"),
