@@ -2648,7 +2648,7 @@ def format_ablation(summary: dict) -> str:
                     f"{100 * suites[k]:.1f}" for k in sim_tasks.TRAIN_SUITES) + " |")
     if summary.get("probe"):
         lines += ["", "Figure 5 (right): mean attention weight per token of the action tokens, "
-                  "place phase of OOD episodes (x 100)", "",
+                  "place phase of validation episodes (x 100)", "",
                   "| Row | wrist | third-person | text | state | place-phase chunks |",
                   "|---|---|---|---|---|---|"]
         lines += [format_probe_row(row, p) for row, p in summary["probe"].items()]
@@ -2715,7 +2715,7 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         save()
     for row in [r for r in ("raw", "raw+sub+mask") if r in rows and probe_episodes]:
         ckpts = [row_config(row, s).out + "/checkpoint.pt" for s in seeds]
-        summary["probe"][row] = probe_attention(ckpts, sim_tasks.OOD_SUITES, probe_episodes,
+        summary["probe"][row] = probe_attention(ckpts, sim_tasks.VAL_SUITES, probe_episodes,
                                                 base.device, base.exec_steps)
         save()
     log(format_ablation(summary))
@@ -3123,7 +3123,7 @@ def add_experiment_commands(sub) -> None:
     q.add_argument("--view-rows", default="raw", help="rows also evaluated without each camera "
                    "(Table 3); empty for none")
     q.add_argument("--probe-episodes", type=int, default=5,
-                   help="OOD episodes per task for the attention probe; 0 = skip")
+                   help="validation episodes per task for the attention probe; 0 = skip")
     q.add_argument("--root", default=None, help="run folders (default runs/ablation[_tiny])")
     q.add_argument("--results", default=None, help="where ablation.json/.md go (default results/)")
     q.add_argument("--jobs", type=int, default=1, help="rows trained side by side, each on "
