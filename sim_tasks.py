@@ -235,9 +235,8 @@ TARGETS = {"spatial": ("plate", "bowl", "tray", "basket", "mat"),
 DIAGONALS = {"train": (0, 1), "val": (2,), "ood": (3,), "held_out": (4,)}
 SPLITS = {scene: {split: [(start, TARGETS[scene][(i + d) % 5])
                           for d in ds for i, start in enumerate(STARTS[scene])]
-                  for split, ds in DIAGONALS.items() if split != "held_out"} for scene in STARTS}
-HELD_OUT = {scene: [(start, TARGETS[scene][(i + 4) % 5]) for i, start in enumerate(STARTS[scene])]
-            for scene in STARTS}
+                  for split, ds in DIAGONALS.items()} for scene in STARTS}
+HELD_OUT = {scene: SPLITS[scene].pop("held_out") for scene in STARTS}   # out of every suite
 STYLE = {"spatial": "pick", "goal": "put"}   # how each scene's instructions are phrased
 TASKS: dict[str, tuple[Task, ...]] = {
     **{scene: _suite(scene, scene, SPLITS[scene]["train"], STYLE[scene]) for scene in SPLITS},
