@@ -2488,6 +2488,7 @@ def summarise_row(per_seed: list[dict]) -> dict:
     out = {}
     for key, suites in (("in_d", sim_tasks.TRAIN_SUITES), ("spatial_ood", ("spatial_ood",)),
                         ("goal_ood", ("goal_ood",)), ("ood", sim_tasks.OOD_SUITES),
+                        ("spatial_val", ("spatial_val",)), ("goal_val", ("goal_val",)),
                         ("val", sim_tasks.VAL_SUITES)):
         vals = [float(np.mean([r["suites"][s]["success"] for s in suites])) for r in per_seed]
         n = per_seed[0]["episodes_per_seed"] * sum(len(sim_tasks.TASKS[s]) for s in suites)
@@ -2620,21 +2621,25 @@ def swap_test(policy: Policy, suites=sim_tasks.OOD_SUITES, episodes: int = 10,
 
 def format_ablation(summary: dict) -> str:
     """ablate's summary -> Markdown: Table 2, its claims, Table 3, the Figure 5 probe."""
-    def cell(s):
-        return f"{100 * s['mean']:.1f} [{100 * s['ci95'][0]:.0f}, {100 * s['ci95'][1]:.0f}]"
+    def cell(s, key):           # intervals on the aggregates only; "-": older results lack it
+        if key not in s:
+            return "-"
+        (lo, hi), m = s[key]["ci95"], f"{100 * s[key]['mean']:.1f}"
+        return f"{m} [{100 * lo:.0f}, {100 * hi:.0f}]" if key in ("in_d", "val", "ood") else m
 
     lines = ["Table 2 (success %, mean [95% interval]; seeds " + ", ".join(map(str, summary["seeds"]))
              + f"; {summary['episodes']} episodes per task and seed)", "",
-             "| Row | Raw | Sub | Mask | In-D | Val | Spatial-OOD | Goal-OOD | OOD mean | "
-             "per seed In-D / OOD |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| Row | Raw | Sub | Mask | In-D | Spatial-Val | Goal-Val | Val | Spatial-OOD | "
+             "Goal-OOD | OOD mean | per seed In-D / Val / OOD |", "|---" * 12 + "|"]
     for row, s in summary["rows"].items():
         o = ABLATION_ROWS[row]
         marks = ["x" if b else "" for b in (o["sub_ratio"] < 1, o["sub_ratio"] > 0, o["mask"])]
-        per = "; ".join(f"{100 * i:.0f} / {100 * d:.0f}"
-                        for i, d in zip(s["in_d"]["per_seed"], s["ood"]["per_seed"]))
-        val = cell(s["val"]) if "val" in s else "-"         # older results have no val split
-        lines.append(f"| {row} | {' | '.join(marks)} | {cell(s['in_d'])} | {val} | "
-                     f"{cell(s['spatial_ood'])} | {cell(s['goal_ood'])} | {cell(s['ood'])} | {per} |")
+        keys = [k for k in ("in_d", "val", "ood") if k in s]
+        per = "; ".join(" / ".join(f"{100 * s[k]['per_seed'][i]:.0f}" for k in keys)
+                        for i in range(len(s["in_d"]["per_seed"])))
+        cells = [cell(s, k) for k in ("in_d", "spatial_val", "goal_val", "val", "spatial_ood",
+                                      "goal_ood", "ood")]
+        lines.append(f"| {row} | {' | '.join(marks)} | {' | '.join(cells)} | {per} |")
     if summary["claims"]:
         lines += ["", "Paper claims, as measured here:", ""]
         lines += [f"- [{'holds' if ok else 'does not hold'}] {c}: {nums}"

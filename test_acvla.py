@@ -1556,6 +1556,7 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     assert set(summary["probe"]["raw"]) == {*acvla.PROBE_GROUPS, "chunks"}
     md = (tmp_path / "results" / "ablation_tiny.md").read_text()
     assert "| raw+sub+mask | x | x | x |" in md and "Table 3" in md
+    assert "| Spatial-Val | Goal-Val | Val |" in md     # the validation split, suite by suite
     # every picture is a valid SVG: the Table 2 bars beside the JSON, then `pictures`
     bars = ET.parse(tmp_path / "results" / "ablation_tiny.svg").getroot()
     assert bars.tag.endswith("svg") and len(bars.findall(".//{*}rect")) >= 1 + 4 + 2 * 4
