@@ -2598,7 +2598,7 @@ def trained_place_instruction(task: sim_tasks.Task) -> str:
                      f"{task.steps[0][1]}")
 
 
-def swap_test(policy: Policy, suites=sim_tasks.OOD_SUITES, episodes: int = 10,
+def swap_test(policy: Policy, suites=sim_tasks.VAL_SUITES, episodes: int = 10,
               swap_after: int = 10, log=print) -> dict:
     """Does the place follow the words? Every task is rolled out twice on the same episodes: told
     its own instruction throughout, and told the trained instruction for its receptacle once the
@@ -3138,15 +3138,16 @@ def add_experiment_commands(sub) -> None:
     q = sub.add_parser("probe", help="attention per token on wrist / third-person / text "
                        "during the place phase (paper Figure 5, right)")
     q.add_argument("--ckpt", action="append", required=True, help="repeat to compare checkpoints")
-    q.add_argument("--suites", default="ood", help="comma list of suites, or all / train / ood")
+    q.add_argument("--suites", default="val", help="comma list of suites, or all / train / val "
+                   "/ ood (ood: the test suites, once per final model)")
     q.add_argument("--episodes", type=int, default=5, help="episodes per task")
     q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
     q.set_defaults(func=cmd_probe)
 
-    q = sub.add_parser("swap", help="does the place follow the words? OOD rollouts told, once "
+    q = sub.add_parser("swap", help="does the place follow the words? rollouts told, once "
                        "the object is held, the trained instruction for their receptacle")
     q.add_argument("--ckpt", required=True, help="a checkpoint.pt written by train")
-    q.add_argument("--suites", default="ood", help="comma list of one-object suites, or ood")
+    q.add_argument("--suites", default="val", help="comma list of one-object suites, or val / ood")
     q.add_argument("--episodes", type=int, default=10, help="episodes per task")
     q.add_argument("--after", type=int, default=10, help="swap once the fingers have been closed "
                    "this many steps (so the grasp has settled)")
