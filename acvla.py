@@ -1716,6 +1716,7 @@ def recipe(train_config: TrainConfig | dict) -> dict:
     d = {**BEFORE_FLAG, **d}
     if not d.get("mask", True):
         d.pop("mask_prob", None)       # unused without the mask: the same weights
+    d["demos"] = os.path.abspath(d["demos"])   # data/demos and /repo/data/demos are one folder
     return {k: v for k, v in d.items() if k not in NOT_WEIGHTS}
 
 

@@ -773,6 +773,12 @@ def test_recipe_ignores_the_mask_share_when_nothing_is_masked():
     assert acvla.recipe(acvla.TrainConfig(mask_prob=0.5)) != acvla.recipe(acvla.TrainConfig())
 
 
+def test_recipe_takes_a_relative_and_an_absolute_demo_folder_as_one():
+    here = acvla.recipe(acvla.TrainConfig(demos="data/demos"))
+    assert acvla.recipe(acvla.TrainConfig(demos=os.path.abspath("data/demos"))) == here
+    assert acvla.recipe(acvla.TrainConfig(demos="data/other")) != here
+
+
 def test_data_collate_returns_the_batch_contract():
     demo, ds = _data_small_dataset(horizon=8)
     rows = np.array([0, 1, 70, len(ds) - 1])
