@@ -1036,6 +1036,7 @@ class DemoDataset:
     left_out: list[tuple[int, str]]  # (demo index, reason) of kept demos without sub-tasks
     segment: np.ndarray | None = None  # int8 (M,) sub-task index k of each step, -1 if none
     recombined: dict | None = None   # (full instr id, k) -> int64 ids of recombinations (below)
+    draws: np.ndarray | None = None  # int64 (M,) times a sampler pass draws each step's samples
 
     @property
     def full_ids(self) -> np.ndarray:
@@ -1217,6 +1218,11 @@ class MixedSampler:
     def next_batch(self) -> np.ndarray:
         """(B,) int64: the sub-task rows first, then the full-demo rows."""
         return np.concatenate([self._draw("sub", self.n_sub), self._draw("full", self.n_full)])
+
+
+def drawn(ds: DemoDataset, ids: np.ndarray) -> np.ndarray:
+    """Sample ids (n,) -> a sampler's pool: each id repeated ds.draws[its step] times."""
+    return ids if ds.draws is None else np.repeat(ids, ds.draws[ds.samples[ids, SAMPLE_STEP]])
 
 
 def collate(ds: DemoDataset, rows: np.ndarray) -> dict:
@@ -1792,11 +1798,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     check(found == tasks, f"{folder}", f"holds demos of {len(found)} tasks, {len(found - tasks)} "
           f"of them not among the {len(tasks)} the benchmark trains on (an older task table?); "
           f"use another --demos folder")
-    per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t in
-                {d["meta"].get("task") for d in demos}}
-    check(set(per_task.values()) == {cfg.demos_per_task}, f"{folder}", f"holds "
-          f"{sorted(set(per_task.values()))} demos per task, --demos-per-task is "
-          f"{cfg.demos_per_task}; use another --demos folder")
+    per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t, _ in tasks}
+    want = {t: cfg.demos_per_task * sim_tasks.SUITE_DEMO_SCALE.get(t.split("/")[0], 1)
+            for t, _ in tasks}
+    check(per_task == want, f"{folder}", f"holds {sorted(set(per_task.values()))} demos per "
+          f"task, --demos-per-task is {cfg.demos_per_task} (Long: 3x); use another --demos folder")
     made = tuple(demos[0]["meta"].get(k, 0.0) for k in ("action_noise", "arrival_kick"))
     if made != (sim_tasks.DEMO_ACTION_NOISE, sim_tasks.DEMO_ARRIVAL_KICK):
         warnings.warn(f"{folder}: demos made with (action noise, arrival kick) {made} m, not the "
@@ -1804,6 +1810,12 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     subtasks = decompose_demos(demos, decomposer)
     alignments, fit = align_demos(demos, subtasks, cfg.align)
     ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)
+    # A suite given k x the demos keeps the share of the samples 1 x gave it: every other demo's
+    # samples are drawn k times per pass. Long's extra demos add variety, not weight (README).
+    dropped = {i for i, _ in ds.dropped}
+    scale = np.array([sim_tasks.SUITE_DEMO_SCALE.get(d["meta"]["task"].split("/")[0], 1)
+                      for i, d in enumerate(demos) if i not in dropped])           # (E,)
+    ds.draws = np.repeat(scale.max() // scale, np.diff(ds.episodes, axis=1)[:, 0])  # (M,)
     log(f"{len(demos)} demos, {len(ds.actions)} steps; {fit}")
     log(f"aligned {len(demos) - len(ds.left_out) - len(ds.dropped)} demos, left out "
         f"{len(ds.left_out)} (full-demo samples only), dropped {len(ds.dropped)}; "
@@ -1896,7 +1908,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
                                       else None)
     per_rank = cfg.batch_size // world
-    sampler = MixedSampler(ds.full_ids, ds.sub_ids, per_rank, cfg.sub_ratio,
+    sampler = MixedSampler(drawn(ds, ds.full_ids), drawn(ds, ds.sub_ids), per_rank, cfg.sub_ratio,
                            np.random.default_rng([cfg.seed, rank]))
     for _ in range(start):                     # replay the index stream: exact resume, ~us/step
         sampler.next_batch()
