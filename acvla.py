@@ -185,7 +185,7 @@ class TrainConfig:
     demos: str = "data/demos"
     """demo folder; generated with the simulator's expert when it has no index.json"""
     demos_per_task: int = 30
-    """expert demos per training task, when the folder is generated"""
+    """expert demos per training task (Long: 3x, sim_tasks.SUITE_DEMO_SCALE)"""
     image_size: int = 64
     """camera images are S x S pixels"""
     steps: int = 12000
@@ -1779,7 +1779,7 @@ def ensure_demos(cfg: TrainConfig, log=print) -> Path:
     """The demo folder, generated with the simulator's expert when it has no index.json."""
     folder = Path(cfg.demos)
     if not (folder / "index.json").exists():
-        log(f"generating {cfg.demos_per_task} expert demos per task into {folder} ...")
+        log(f"generating {cfg.demos_per_task} expert demos per task (Long: 3x) into {folder} ...")
         sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, cfg.demos_per_task,
                                  cfg.image_size, cfg.seed, log=log)
     return folder
