@@ -185,7 +185,7 @@ class TrainConfig:
     demos: str = "data/demos"
     """demo folder; generated with the simulator's expert when it has no index.json"""
     demos_per_task: int = 30
-    """expert demos per training task (Long: 3x, sim_tasks.SUITE_DEMO_SCALE)"""
+    """expert demos per training task (times sim_tasks.SUITE_DEMO_SCALE for its suite)"""
     image_size: int = 64
     """camera images are S x S pixels"""
     steps: int = 12000
@@ -1779,7 +1779,8 @@ def ensure_demos(cfg: TrainConfig, log=print) -> Path:
     """The demo folder, generated with the simulator's expert when it has no index.json."""
     folder = Path(cfg.demos)
     if not (folder / "index.json").exists():
-        log(f"generating {cfg.demos_per_task} expert demos per task (Long: 3x) into {folder} ...")
+        log(f"generating {cfg.demos_per_task} expert demos per task (x "
+            f"{sim_tasks.SUITE_DEMO_SCALE}) into {folder} ...")
         sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, cfg.demos_per_task,
                                  cfg.image_size, cfg.seed, log=log)
     return folder
@@ -1801,8 +1802,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t, _ in tasks}
     want = {t: cfg.demos_per_task * sim_tasks.SUITE_DEMO_SCALE.get(t.split("/")[0], 1)
             for t, _ in tasks}
-    check(per_task == want, f"{folder}", f"holds {sorted(set(per_task.values()))} demos per "
-          f"task, --demos-per-task is {cfg.demos_per_task} (Long: 3x); use another --demos folder")
+    wrong = [f"{t}: {per_task[t]}" for t, n in sorted(want.items()) if per_task[t] != n]
+    check(not wrong, f"{folder}", f"holds other demo counts ({', '.join(wrong[:3])}) than "
+          f"--demos-per-task {cfg.demos_per_task} x {sim_tasks.SUITE_DEMO_SCALE}; use another "
+          f"--demos folder, or top this one up with `python sim_tasks.py demos --out {folder} "
+          f"--episodes {cfg.demos_per_task}`")
     made = tuple(demos[0]["meta"].get(k, 0.0) for k in ("action_noise", "arrival_kick"))
     if made != (sim_tasks.DEMO_ACTION_NOISE, sim_tasks.DEMO_ARRIVAL_KICK):
         warnings.warn(f"{folder}: demos made with (action noise, arrival kick) {made} m, not the "
@@ -1810,12 +1814,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     subtasks = decompose_demos(demos, decomposer)
     alignments, fit = align_demos(demos, subtasks, cfg.align)
     ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)
-    # A suite given k x the demos keeps the share of the samples 1 x gave it: every other demo's
-    # samples are drawn k times per pass. Long's extra demos add variety, not weight (README).
+    # a suite given k x the demos keeps its 1 x share of the samples: extra demos add variety
     dropped = {i for i, _ in ds.dropped}
     scale = np.array([sim_tasks.SUITE_DEMO_SCALE.get(d["meta"]["task"].split("/")[0], 1)
                       for i, d in enumerate(demos) if i not in dropped])           # (E,)
-    ds.draws = np.repeat(scale.max() // scale, np.diff(ds.episodes, axis=1)[:, 0])  # (M,)
+    ds.draws = np.repeat(np.lcm.reduce(scale) // scale, np.diff(ds.episodes, axis=1)[:, 0])  # (M,)
     log(f"{len(demos)} demos, {len(ds.actions)} steps; {fit}")
     log(f"aligned {len(demos) - len(ds.left_out) - len(ds.dropped)} demos, left out "
         f"{len(ds.left_out)} (full-demo samples only), dropped {len(ds.dropped)}; "
