@@ -52,6 +52,7 @@ import time
 import urllib.error
 import urllib.request
 import warnings
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Protocol
@@ -2438,6 +2439,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenProcessPool:      # an `ablate --jobs` worker was killed (out of memory, kill -9)
+        print("error: a worker process died (out of memory?); the others saved their step; run "
+              "the same command to resume", file=sys.stderr)
+        return 1
 
 
 # ==============================================================================================
@@ -2495,7 +2500,7 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
 
 
 def trained_and_evaluated_args(args: tuple) -> dict:
-    """trained_and_evaluated(*args), for a process pool's imap."""
+    """trained_and_evaluated(*args), for a process pool's map."""
     return trained_and_evaluated(*args)
 
 
@@ -2708,10 +2713,13 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         # rows side by side in processes of cores / jobs threads each: on a small CPU that gets
         # more samples/s out of it than one run on every core (README, "Speed")
         import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
         ensure_demos(base, log)                       # once, before the runs share the folder
         threads = max(1, torch.get_num_threads() // jobs)
-        pool = multiprocessing.get_context("spawn").Pool(jobs, torch.set_num_threads, (threads,))
-        runs = pool.imap(trained_and_evaluated_args, calls)
+        # not multiprocessing.Pool: a killed worker breaks this pool (map raises), never hangs it
+        pool = ProcessPoolExecutor(jobs, multiprocessing.get_context("spawn"),
+                                   initializer=torch.set_num_threads, initargs=(threads,))
+        runs = pool.map(trained_and_evaluated_args, calls)
     else:
         runs = (trained_and_evaluated(*c) for c in calls)
     per_row: dict[str, list[dict]] = {}
@@ -2723,9 +2731,11 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
             summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
             summary["claims"] = ablation_claims(summary["rows"])
             save()
-    finally:       # done, Ctrl-C or a kill: no worker outlives us (each ends its step, saves)
+    finally:       # done, Ctrl-C, a kill or a dead worker: the others end their step, save, stop
         if pool:
-            pool.terminate()
+            for worker in multiprocessing.active_children():
+                worker.terminate()
+            pool.shutdown(cancel_futures=True)
     for row in [r for r in view_rows if r in rows]:
         by_view = {"both": per_row[row]}
         for view in ("no_third", "no_wrist"):

@@ -1495,27 +1495,39 @@ def test_cli_ctrl_c_or_kill_in_training_saves_and_says_how_to_resume(_train_demo
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads children from /proc")
-def test_ablate_jobs_interrupted_leaves_no_worker_running(_train_demos, tmp_path):
-    """An interrupt sent to `ablate --jobs 2` alone: both workers save their step and end too."""
-    code = (f"import acvla; acvla.ablate(acvla.TrainConfig(**{{**acvla.TINY, 'demos': {str(_train_demos)!r}, "
-            f"'demos_per_task': 1, 'steps': 100000, 'log_every': 5}}), rows=('raw', 'raw+sub'), "
-            f"jobs=2, root={str(tmp_path)!r}, results={str(tmp_path)!r})")
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+@pytest.mark.parametrize("how", ["interrupt", "a worker killed"])
+def test_ablate_jobs_stopped_leaves_no_worker_running(_train_demos, tmp_path, how):
+    """`ablate --jobs 2` told to stop (an interrupt to it alone) or losing a worker (kill -9,
+    as the out-of-memory killer does): the other workers save their step and end, the parent
+    exits with one line, nothing hangs."""
+    args = ["ablate", "--tiny", "--demos", str(_train_demos), "--steps", "100000", "--rows",
+            "raw,raw+sub", "--jobs", "2", "--root", str(tmp_path), "--results", str(tmp_path)]
+    code = (f"import acvla, sys; acvla.TINY.update(demos_per_task=1, log_every=5); "
+            f"sys.exit(acvla.main({args!r}))")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline, started = time.time() + 120, set()
     while time.time() < deadline and len(started) < 2:
         line = p.stdout.readline()                    # "[raw seed 0] step 5/100000 ..."
+        if not line:
+            break
         if " step " in line:
             started.add(line.split("]")[0])
     children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
+    workers = [c for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
 
     def running(pid):
         stat = Path(f"/proc/{pid}/stat")
         return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
     try:
-        p.send_signal(signal.SIGINT)                  # to the parent alone, as `kill -INT PID`
+        if how == "interrupt":
+            p.send_signal(signal.SIGINT)              # to the parent alone, as `kill -INT PID`
+        else:
+            os.kill(workers[0], signal.SIGKILL)
         stdout, stderr = p.communicate(timeout=60)
-        assert "KeyboardInterrupt" in stderr and len(started) == 2, stderr[-2000:]
+        assert len(started) == 2 and len(workers) == 2 and "Traceback" not in stderr, stderr[-2000:]
+        want = (130, "interrupted") if how == "interrupt" else (1, "error: a worker process died")
+        assert p.returncode == want[0] and stderr.strip().splitlines()[-1].startswith(want[1])
         while time.time() < deadline and any(map(running, children)):
             time.sleep(0.1)
         assert not any(map(running, children))
@@ -1523,7 +1535,9 @@ def test_ablate_jobs_interrupted_leaves_no_worker_running(_train_demos, tmp_path
         for pid in [p.pid, *children]:
             if running(pid):
                 os.kill(pid, signal.SIGKILL)
-    for row in ("raw", "raw+sub"):
+    saved = [(tmp_path / row / "seed0" / "checkpoint.pt").exists() for row in ("raw", "raw+sub")]
+    assert sum(saved) == (2 if how == "interrupt" else 1)     # the killed one had not saved yet
+    for row in [r for r, ok in zip(("raw", "raw+sub"), saved) if ok]:
         assert acvla.load_checkpoint(tmp_path / row / "seed0" / "checkpoint.pt")["step"] >= 5
 
 
