@@ -1457,7 +1457,7 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
            (["train", "--recombine", "-1"], "--recombine -1"), (["ablate", "--jobs", "0"], "--jobs 0"),
            (["train", "--image-size", "128"], "--image-size 128"),
            (["train", "--tiny", "--demos", str(_train_demos), "--out", str(tmp_path / "x")],
-            "demos per task"),
+            "other demo counts"),
            (["eval", "--ckpt", ckpt, "--exec-steps", "0"], "--exec-steps 0"),
            (["eval", "--ckpt", ckpt, "--paraphrase", "--suites", "goal,long"], "long/0")]
     if not torch.cuda.is_available():
