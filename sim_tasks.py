@@ -249,7 +249,7 @@ TASKS: dict[str, tuple[Task, ...]] = {
 }
 SUITES = tuple(TASKS)
 TRAIN_SUITES = ("spatial", "goal", "object", "long")
-SUITE_DEMO_SCALE = {"long": 3}   # demos per task x this: Long's two-object tasks need more variety
+SUITE_DEMO_SCALE = {"long": 3}   # demos per task x this: Long's two-object tasks (in doubt: README v3)
 VAL_SUITES = ("spatial_val", "goal_val")
 OOD_SUITES = ("spatial_ood", "goal_ood")
 
