@@ -1817,7 +1817,7 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)
     # a suite given k x the demos keeps its 1 x share of the samples: extra demos add variety
     dropped = {i for i, _ in ds.dropped}
-    scale = np.array([sim_tasks.SUITE_DEMO_SCALE.get(d["meta"]["task"].split("/")[0], 1)
+    scale = np.array([want[d["meta"]["task"]] // cfg.demos_per_task
                       for i, d in enumerate(demos) if i not in dropped])           # (E,)
     ds.draws = np.repeat(np.lcm.reduce(scale) // scale, np.diff(ds.episodes, axis=1)[:, 0])  # (M,)
     log(f"{len(demos)} demos, {len(ds.actions)} steps; {fit}")
