@@ -186,7 +186,7 @@ class TrainConfig:
     demos: str = "data/demos"
     """demo folder; generated with the simulator's expert when it has no index.json"""
     demos_per_task: int = 30
-    """expert demos per training task (times sim_tasks.SUITE_DEMO_SCALE for its suite)"""
+    """expert demos per training task, when the folder is generated"""
     image_size: int = 64
     """camera images are S x S pixels"""
     steps: int = 12000
@@ -1037,7 +1037,6 @@ class DemoDataset:
     left_out: list[tuple[int, str]]  # (demo index, reason) of kept demos without sub-tasks
     segment: np.ndarray | None = None  # int8 (M,) sub-task index k of each step, -1 if none
     recombined: dict | None = None   # (full instr id, k) -> int64 ids of recombinations (below)
-    draws: np.ndarray | None = None  # int64 (M,) times a sampler pass draws each step's samples
 
     @property
     def full_ids(self) -> np.ndarray:
@@ -1219,11 +1218,6 @@ class MixedSampler:
     def next_batch(self) -> np.ndarray:
         """(B,) int64: the sub-task rows first, then the full-demo rows."""
         return np.concatenate([self._draw("sub", self.n_sub), self._draw("full", self.n_full)])
-
-
-def drawn(ds: DemoDataset, ids: np.ndarray) -> np.ndarray:
-    """Sample ids (n,) -> a sampler's pool: each id repeated ds.draws[its step] times."""
-    return ids if ds.draws is None else np.repeat(ids, ds.draws[ds.samples[ids, SAMPLE_STEP]])
 
 
 def collate(ds: DemoDataset, rows: np.ndarray) -> dict:
@@ -1780,8 +1774,7 @@ def ensure_demos(cfg: TrainConfig, log=print) -> Path:
     """The demo folder, generated with the simulator's expert when it has no index.json."""
     folder = Path(cfg.demos)
     if not (folder / "index.json").exists():
-        log(f"generating {cfg.demos_per_task} expert demos per task (x "
-            f"{sim_tasks.SUITE_DEMO_SCALE}) into {folder} ...")
+        log(f"generating {cfg.demos_per_task} expert demos per task into {folder} ...")
         sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, cfg.demos_per_task,
                                  cfg.image_size, cfg.seed, log=log)
     return folder
@@ -1800,14 +1793,11 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     check(found == tasks, f"{folder}", f"holds demos of {len(found)} tasks, {len(found - tasks)} "
           f"of them not among the {len(tasks)} the benchmark trains on (an older task table?); "
           f"use another --demos folder")
-    per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t, _ in tasks}
-    want = {t: cfg.demos_per_task * sim_tasks.SUITE_DEMO_SCALE.get(t.split("/")[0], 1)
-            for t, _ in tasks}
-    wrong = [f"{t}: {per_task[t]}" for t, n in sorted(want.items()) if per_task[t] != n]
-    check(not wrong, f"{folder}", f"holds other demo counts ({', '.join(wrong[:3])}) than "
-          f"--demos-per-task {cfg.demos_per_task} x {sim_tasks.SUITE_DEMO_SCALE}; use another "
-          f"--demos folder, or top this one up with `python sim_tasks.py demos --out {folder} "
-          f"--episodes {cfg.demos_per_task}`")
+    per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t in
+                {d["meta"].get("task") for d in demos}}
+    check(set(per_task.values()) == {cfg.demos_per_task}, f"{folder}", f"holds "
+          f"{sorted(set(per_task.values()))} demos per task, --demos-per-task is "
+          f"{cfg.demos_per_task}; use another --demos folder")
     made = tuple(demos[0]["meta"].get(k, 0.0) for k in ("action_noise", "arrival_kick"))
     if made != (sim_tasks.DEMO_ACTION_NOISE, sim_tasks.DEMO_ARRIVAL_KICK):
         warnings.warn(f"{folder}: demos made with (action noise, arrival kick) {made} m, not the "
@@ -1815,11 +1805,6 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     subtasks = decompose_demos(demos, decomposer)
     alignments, fit = align_demos(demos, subtasks, cfg.align)
     ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)
-    # a suite given k x the demos keeps its 1 x share of the samples: extra demos add variety
-    dropped = {i for i, _ in ds.dropped}
-    scale = np.array([want[d["meta"]["task"]] // cfg.demos_per_task
-                      for i, d in enumerate(demos) if i not in dropped])           # (E,)
-    ds.draws = np.repeat(np.lcm.reduce(scale) // scale, np.diff(ds.episodes, axis=1)[:, 0])  # (M,)
     log(f"{len(demos)} demos, {len(ds.actions)} steps; {fit}")
     log(f"aligned {len(demos) - len(ds.left_out) - len(ds.dropped)} demos, left out "
         f"{len(ds.left_out)} (full-demo samples only), dropped {len(ds.dropped)}; "
@@ -1912,7 +1897,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
                                       else None)
     per_rank = cfg.batch_size // world
-    sampler = MixedSampler(drawn(ds, ds.full_ids), drawn(ds, ds.sub_ids), per_rank, cfg.sub_ratio,
+    sampler = MixedSampler(ds.full_ids, ds.sub_ids, per_rank, cfg.sub_ratio,
                            np.random.default_rng([cfg.seed, rank]))
     for _ in range(start):                     # replay the index stream: exact resume, ~us/step
         sampler.next_batch()

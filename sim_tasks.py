@@ -249,7 +249,6 @@ TASKS: dict[str, tuple[Task, ...]] = {
 }
 SUITES = tuple(TASKS)
 TRAIN_SUITES = ("spatial", "goal", "object", "long")
-SUITE_DEMO_SCALE = {"long": 3}   # demos per task x this: Long's two-object tasks (in doubt: README v3)
 VAL_SUITES = ("spatial_val", "goal_val")
 OOD_SUITES = ("spatial_ood", "goal_ood")
 
@@ -785,19 +784,19 @@ def load_demo_dir(folder: str | Path) -> list[dict]:
 def generate_demos(out: str | Path, suites=TRAIN_SUITES, episodes: int = 20, image_size: int = DEFAULT_IMAGE_SIZE,
                    seed: int = 0, action_noise: float = DEMO_ACTION_NOISE, arrival_kick: float = DEMO_ARRIVAL_KICK,
                    log=print) -> list[dict]:
-    """`episodes` (x SUITE_DEMO_SCALE) expert demos per task into `out`, skipping files there
-    (a crashed run resumes); seeds seed*100003 + task offset + i; failures not saved."""
+    """Expert demos of every task of the suites into `out`, skipping files already there (an
+    interrupted run resumes); seeds seed*100003 + task offset + i; failed episodes not saved."""
     if arrival_kick and not ARRIVAL_MIN <= arrival_kick <= 0.2:
         raise ValueError(f"arrival kick {arrival_kick} m: use 0 (off) or {ARRIVAL_MIN} .. 0.2 m")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = all_tasks(suites)
     entries, failed, t0, done_n = [], 0, time.time(), 0
-    total = sum(episodes * SUITE_DEMO_SCALE.get(t.suite, 1) for t in tasks)
+    total = len(tasks) * episodes
     for ti, task in enumerate(tasks):
         env = None
         s, kept = seed * 100003 + ti * 1000, 0
-        while kept < episodes * SUITE_DEMO_SCALE.get(task.suite, 1):
+        while kept < episodes:
             name = f"{task.suite}_{task.index}_{s:07d}.npz"
             path = out / name
             if path.exists():
@@ -1093,7 +1092,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demos", help="generate scripted expert demos (resumable)")
     s.add_argument("--out", required=True, help="demo folder (index.json + one .npz per episode)")
     s.add_argument("--suites", default="train", help="comma list, or all / train / val / ood")
-    s.add_argument("--episodes", type=int, default=20, help=f"demos per task (x {SUITE_DEMO_SCALE})")
+    s.add_argument("--episodes", type=int, default=20, help="demos per task")
     s.add_argument("--size", type=int, default=DEFAULT_IMAGE_SIZE, help="image size (px)")
     s.add_argument("--seed", type=int, default=0, help="seeds the episodes' layouts and kicks")
     s.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE,

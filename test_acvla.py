@@ -1219,7 +1219,7 @@ def test_model_bench_runs():
 # ==============================================================================================
 @pytest.fixture(scope="module")
 def _train_demos(tmp_path_factory):
-    """One 32 px expert demo per training task (3 per Long task), shared by the training tests."""
+    """One 32 px expert demo per training task, shared by the training tests (~2 s)."""
     import sim_tasks
     folder = tmp_path_factory.mktemp("demos")
     sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, episodes=1, image_size=32, log=lambda *_: None)
@@ -1241,28 +1241,6 @@ def test_training_warns_on_demos_made_with_other_kicks(_train_demos, monkeypatch
     monkeypatch.setattr(sim_tasks, "DEMO_ARRIVAL_KICK", 0.0)   # as if the folder predated the kicks
     with pytest.warns(UserWarning, match=r"\(action noise, arrival kick\) \(0.006, 0.1\)"):
         acvla.prepare_dataset(cfg, acvla.RuleDecomposer(), log=quiet)
-
-
-def test_long_gets_three_times_the_demos_each_drawn_a_third_as_often(_train_demos, tmp_path,
-                                                                      monkeypatch):
-    seen, prepare, sampler = {}, acvla.prepare_dataset, acvla.MixedSampler
-    monkeypatch.setattr(acvla, "prepare_dataset",
-                        lambda *a, **k: seen.setdefault("ds", prepare(*a, **k)))
-    monkeypatch.setattr(acvla, "MixedSampler", lambda full, sub, *a: seen.setdefault(
-        "pools", (full, sub)) and sampler(full, sub, *a))
-    acvla.train(_train_cfg(_train_demos, tmp_path / "run", steps=1), log=lambda *a, **k: None)
-    ds, index = seen["ds"], json.loads((_train_demos / "index.json").read_text())["episodes"]
-    long = np.array([e["suite"] == "long" for e in index])            # (E,) one flag per demo
-    assert long.sum() == 3 * len(sim_tasks.all_tasks(("long",))) and not ds.dropped
-    long_step = np.repeat(long, np.diff(ds.episodes, axis=1)[:, 0])    # (M,)
-    for ids, pool in zip((ds.full_ids, ds.sub_ids), seen["pools"]):
-        # per pass of the sampler: each sample of the other suites 3 times, each of Long's once
-        want = np.where(long_step[ds.samples[ids, acvla.SAMPLE_STEP]], 1, 3)
-        assert np.array_equal(np.bincount(pool, minlength=len(ds))[ids], want)
-    with pytest.raises(ValueError, match=r"other demo counts \(goal/0: 1, goal/1: 1, goal/2: 1\) "
-                       r"than --demos-per-task 3 x \{'long': 3\}.* top this one up"):
-        prepare(_train_cfg(_train_demos, "unused", demos_per_task=3), acvla.RuleDecomposer(),
-                log=lambda *_: None)
 
 
 def test_train_resume_continues_exactly(_train_demos, tmp_path):
@@ -1457,7 +1435,7 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
            (["train", "--recombine", "-1"], "--recombine -1"), (["ablate", "--jobs", "0"], "--jobs 0"),
            (["train", "--image-size", "128"], "--image-size 128"),
            (["train", "--tiny", "--demos", str(_train_demos), "--out", str(tmp_path / "x")],
-            "other demo counts"),
+            "demos per task"),
            (["eval", "--ckpt", ckpt, "--exec-steps", "0"], "--exec-steps 0"),
            (["eval", "--ckpt", ckpt, "--paraphrase", "--suites", "goal,long"], "long/0")]
     if not torch.cuda.is_available():
