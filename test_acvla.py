@@ -898,28 +898,22 @@ def test_data_align_reads_a_lerobot_v3_folder(tmp_path, capsys):
     assert "no meta/info.json" in capsys.readouterr().err
 
 
-def test_data_cli_decompose_and_align(tmp_path):
-    out = subprocess.run([sys.executable, "acvla.py", "decompose",
-                          "put both the red cube and the blue cylinder in the tray"],
-                         cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout) == ["pick up the red cube", "place it in the tray",
-                                      "pick up the blue cylinder", "place it in the tray"]
+def test_data_cli_decompose_and_align(tmp_path, capsys):
+    assert acvla.main(["decompose", "put both the red cube and the blue cylinder in the tray"]) == 0
+    assert json.loads(capsys.readouterr().out) == ["pick up the red cube", "place it in the tray",
+                                                   "pick up the blue cylinder", "place it in the tray"]
     demos = _data_expert_demos(3)
     bad = _data_piecewise_demo(range(59), [*range(10, 20), *range(26, 35)])   # a regrasp
     bad["meta"].update(task="synthetic", suite="synthetic", subtasks=demos[0]["meta"]["subtasks"])
     _data_write_demo_dir(tmp_path / "demos", demos + [bad])
-    out = subprocess.run([sys.executable, "acvla.py", "align", "--demos", str(tmp_path / "demos")],
-                         cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    text = out.stdout
+    assert acvla.main(["align", "--demos", str(tmp_path / "demos")]) == 0
+    text = capsys.readouterr().out
     assert "eps = " in text and "two-means" in text
     assert "aligned 3 / 4 demos; left out 1" in text and "do not match" in text
     assert "within +-2 steps: 5 / 5 = 100.0%" in text           # 1 + 3 + 1 boundaries
     assert "gripper " in text and "|" in text                         # the timeline is drawn
-    out = subprocess.run([sys.executable, "acvla.py", "align", "--demos", str(tmp_path / "none")],
-                         cwd=_DATA_ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "no index.json" in out.stderr
+    assert acvla.main(["align", "--demos", str(tmp_path / "none")]) == 2
+    assert "no index.json" in capsys.readouterr().err
 
 
 # ==============================================================================================
@@ -1175,7 +1169,7 @@ def test_model_flow_overfit_recovers_chunks(_model_one_thread):
     """Does it learn: 4 fixed (observation, chunk) pairs, 300 AdamW steps; the loss falls 10x
     and K=10 Euler steps from fresh noise land on each sample's own chunk: mean abs error < 0.15
     (chunks are N(0, 1), so distinct chunks are ~1.1 apart; 0.04-0.08 when written)."""
-    cfg = PolicyConfig.tiny()
+    cfg = PolicyConfig.tiny(image_size=32)
     torch.manual_seed(0)
     model = VLAPolicy(cfg)
     b = _model_batch(cfg, 4, seed=1)
@@ -1279,7 +1273,7 @@ def test_policy_noise_is_per_episode(_train_demos, tmp_path):
     assert not np.allclose(alone[0], first_actions(obs[1:], [8])[0], atol=1e-3)
 
 
-def test_checkpoint_errors_are_clear(_train_demos, tmp_path):
+def test_checkpoint_errors_are_clear(_train_demos, tmp_path, capsys):
     ckpt = acvla.train(_train_cfg(_train_demos, tmp_path / "run"), log=lambda *a, **k: None)
     with pytest.raises(ValueError, match="other settings .*sub_ratio"):
         acvla.train(_train_cfg(_train_demos, tmp_path / "run", sub_ratio=0.25), resume=True,
@@ -1294,9 +1288,10 @@ def test_checkpoint_errors_are_clear(_train_demos, tmp_path):
         acvla.load_checkpoint(other)
     with pytest.raises(ValueError, match="no checkpoint at"):
         acvla.load_checkpoint(tmp_path / "missing.pt")
-    r = subprocess.run([sys.executable, "acvla.py", "eval", "--ckpt", str(bad)],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not a readable" in r.stderr
+    capsys.readouterr()
+    assert acvla.main(["eval", "--ckpt", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a readable" in err
 
 
 def test_train_config_validation():
@@ -1564,7 +1559,7 @@ def test_ablation_claims_read_the_numbers():
 def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path, monkeypatch,
                                                              capfd):
     import sim_tasks
-    monkeypatch.setattr(sim_tasks.Task, "max_steps", property(lambda task: 12))  # short episodes
+    monkeypatch.setattr(sim_tasks.Task, "max_steps", property(lambda task: 6))  # short episodes
     base = _train_cfg(_train_demos, tmp_path / "unused")
     logs = []
     kw = dict(rows=("raw", "raw+sub+mask"), seeds=(0,), episodes=1, view_rows=("raw",),
