@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import collections
 import functools
 import html
 import http.client
@@ -1793,8 +1794,7 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
     check(found == tasks, f"{folder}", f"holds demos of {len(found)} tasks, {len(found - tasks)} "
           f"of them not among the {len(tasks)} the benchmark trains on (an older task table?); "
           f"use another --demos folder")
-    per_task = {t: [d["meta"].get("task") for d in demos].count(t) for t in
-                {d["meta"].get("task") for d in demos}}
+    per_task = collections.Counter(d["meta"].get("task") for d in demos)
     check(set(per_task.values()) == {cfg.demos_per_task}, f"{folder}", f"holds "
           f"{sorted(set(per_task.values()))} demos per task, --demos-per-task is "
           f"{cfg.demos_per_task}; use another --demos folder")
