@@ -141,7 +141,7 @@ class PolicyConfig:
     horizon: int = 8                         # H, actions per chunk
     action_dim: int = 7                      # D: delta xyz, delta rpy, gripper command
     state_dim: int = 7                       # Q: ee xyz, rpy, finger opening
-    proprio: str = "gripper"                 # what of the state the model sees (policy_state)
+    proprio: str = "height"                  # what of the state the model sees (policy_state)
     cnn_channels: tuple[int, ...] = (16, 32, 64, 128)   # per conv block of a camera encoder
     cnn_strides: tuple[int, ...] = (2, 2, 2, 1)         # 64 px -> an 8x8 final map
     keypoints: int = 32                      # spatial-softmax keypoints, one image token
@@ -212,8 +212,8 @@ class TrainConfig:
     """chance that a place-phase sample is masked (README: why not 1)"""
     recombine: float = 0.5
     """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
-    proprio: str = "gripper"
-    """state the policy sees: 'gripper' (finger opening), 'height' (+ ee z), 'full' (+ ee pose)"""
+    proprio: str = "height"
+    """state the policy sees: 'height' (opening + ee z), 'gripper' (opening), 'full' (+ ee pose)"""
     state_noise: float = 0.2
     """std of Gaussian noise on the normalised state in training"""
     image_shift: int = 0
@@ -1341,9 +1341,10 @@ class Tokenizer:
 
 
 def policy_state(state: torch.Tensor, proprio: str) -> torch.Tensor:
-    """(B, 7) normalised state -> what the policy sees: with 'gripper', the ee pose is zeroed
-    ('height' keeps its z). In a fixed layout the pose time-stamps a demo, and a policy that sees
-    it replays the demo instead of acting on the images (README, "Design choices")."""
+    """(B, 7) normalised state -> what the policy sees: with 'height', the ee pose is zeroed but
+    its z ('gripper' zeroes z too). In a fixed layout the whole pose time-stamps a demo, and a
+    policy that sees it replays the demo instead of acting on the images; the height alone tells
+    when a lift is done (README, "Design choices")."""
     if proprio == "full":
         return state
     keep = torch.zeros(state.shape[-1], dtype=state.dtype, device=state.device)

@@ -1312,6 +1312,8 @@ def test_policy_state_hides_the_pose_only():
     assert torch.equal(seen[:, 6], state[:, 6]) and not seen[:, :6].any()
     seen = acvla.policy_state(state, "height")
     assert torch.equal(seen[:, 2::4], state[:, 2::4]) and not seen[:, [0, 1, 3, 4, 5]].any()
+    default = acvla.TrainConfig().policy_config(64, 24).proprio   # a lift that knows it is done
+    assert torch.equal(acvla.policy_state(state, default), seen)
 
 
 def test_model_inputs_noise_only_in_training():
