@@ -1477,8 +1477,8 @@ def test_ablate_jobs_stopped_leaves_no_worker_running(_train_demos, tmp_path, ho
     exits with one line, nothing hangs."""
     args = ["ablate", "--tiny", "--demos", str(_train_demos), "--steps", "100000", "--rows",
             "raw,raw+sub", "--jobs", "2", "--root", str(tmp_path), "--results", str(tmp_path)]
-    code = (f"import acvla, sys; acvla.TINY.update(demos_per_task=1, log_every=5); "
-            f"sys.exit(acvla.main({args!r}))")
+    code = (f"import acvla, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            f"acvla.TINY.update(demos_per_task=1, log_every=5); sys.exit(acvla.main({args!r}))")
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline, started = time.time() + 120, set()
@@ -2077,7 +2077,7 @@ def test_piper_ctrl_c_never_cuts_a_frame_group():
     host = _PiperInterruptingPort(bus, "host")
     bus.ports.append(host)
     arm = piper.PiperArm(host)
-    before = signal.getsignal(signal.SIGINT)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job ignores it
     try:
         arm.connect()
         arm.enable()
@@ -2086,8 +2086,9 @@ def test_piper_ctrl_c_never_cuts_a_frame_group():
             arm.move_to_pose(arm.tip())
         ids = [f.can_id for _, name, f in bus.log if name == "memory:host"]
         assert ids[-4:] == [0x151, 0x152, 0x153, 0x154]  # the whole group went out first
-        assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
     finally:
+        signal.signal(signal.SIGINT, before)
         arm.close()
         sim.close()
 
