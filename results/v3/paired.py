@@ -1,8 +1,10 @@
-"""Per-seed differences of a trial against its paired baseline (the same initial weights and
-batches per seed), from their evaluation files results/v3/<name>_seed<N>_eval.json and, where
-both have them, _val_paraphrased.json (gap = Val told its own phrasing - told LIBERO's other).
+"""Per-seed figures of one recipe, or per-seed differences of a trial against its paired
+baseline (the same initial weights and batches per seed), with the mean and a Student t 95%
+interval over the seeds, from results/v3/<name>_seed<N>_eval.json and, where there are, the
+_val_paraphrased.json files (gap = Val told its own phrasing - Val told LIBERO's other).
 From the repository root:
-    python results/v3/paired.py rephrase0 rephrase02
+    python results/v3/paired.py height                 # the default's seeds
+    python results/v3/paired.py rephrase0 rephrase02   # a trial against its paired baseline
 """
 import json
 import sys
@@ -11,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
 
 
 def figures(name: str, seed: int) -> dict:
@@ -23,13 +26,14 @@ def figures(name: str, seed: int) -> dict:
     return out
 
 
-base, trial = sys.argv[1], sys.argv[2]
-seeds = [n for n in range(4) if (HERE / f"{trial}_seed{n}_eval.json").exists()
-         and (HERE / f"{base}_seed{n}_eval.json").exists()]
-rows = {n: (figures(base, n), figures(trial, n)) for n in seeds}
-keys = [k for k in ("In-D", "Val", "gap") if all(k in b and k in t for b, t in rows.values())]
-for k in keys:
-    d = np.array([t[k] - b[k] for b, t in rows.values()])
-    print(f"{k:5s} {trial} - {base}, seeds {seeds}: " + " / ".join(f"{v:+.1f}" for v in d) +
-          f"   mean {d.mean():+.1f}   ({base} {np.mean([b[k] for b, _ in rows.values()]):.1f},"
-          f" {trial} {np.mean([t[k] for _, t in rows.values()]):.1f})")
+names = sys.argv[1:]
+seeds = [n for n in range(10) if all((HERE / f"{r}_seed{n}_eval.json").exists() for r in names)]
+rows = [[figures(r, n) for r in names] for n in seeds]                  # (seeds, names)
+for k in ("In-D", "Val", "gap"):
+    if not all(k in f for row in rows for f in row):
+        continue
+    v = np.array([row[-1][k] - (row[0][k] if len(names) == 2 else 0) for row in rows])
+    half = T95[len(v) - 1] * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
+    what, fmt = (f"{names[1]} - {names[0]}", "+.1f") if len(names) == 2 else (names[0], ".1f")
+    print(f"{k:5s} {what}, seeds {seeds}: " + " / ".join(f"{x:{fmt}}" for x in v) +
+          f"   mean {v.mean():{fmt}} [{v.mean() - half:{fmt}}, {v.mean() + half:{fmt}}]")
