@@ -27,7 +27,11 @@ def figures(name: str, seed: int) -> dict:
 
 
 names = sys.argv[1:]
+if len(names) not in (1, 2):
+    sys.exit("usage: python results/v3/paired.py RECIPE [TRIAL]")
 seeds = [n for n in range(10) if all((HERE / f"{r}_seed{n}_eval.json").exists() for r in names)]
+if not seeds:
+    sys.exit(f"no seed with results/v3/<name>_seed<N>_eval.json for each of {names}")
 rows = [[figures(r, n) for r in names] for n in seeds]                  # (seeds, names)
 for k in ("In-D", "Val", "gap"):
     if not all(k in f for row in rows for f in row):
