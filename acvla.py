@@ -212,6 +212,8 @@ class TrainConfig:
     """chance that a place-phase sample is masked (README: why not 1)"""
     recombine: float = 0.5
     """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
+    rephrase: float = 0.2
+    """chance that a full-demo sample is told in other words, REPHRASINGS (README; 0 = off)"""
     proprio: str = "height"
     """state the policy sees: 'height' (opening + ee z), 'gripper' (opening), 'full' (+ ee pose)"""
     state_noise: float = 0.2
@@ -1176,6 +1178,49 @@ def recombine(ds: DemoDataset, rows: np.ndarray, instr: torch.Tensor, prob: floa
     return torch.tensor(out, dtype=instr.dtype)
 
 
+# Rephrased instructions (TrainConfig.rephrase): a full-demo sample of one pick and one place is
+# told, now and then, with other verbs around the same two phrases, so that the scene's own
+# verbs stop being a cue and other phrasings (LIBERO's "pick up X and place it in Y" among them,
+# which training never says) are read by their phrases.
+#   "put the bowl on the plate" may be told "take the bowl and set it on the plate"
+REPHRASINGS = ("move {x} {y}", "take {x} and set it {y}", "grab {x} and drop it {y}")
+
+
+def rephrasings(ds: DemoDataset) -> dict[int, np.ndarray]:
+    """Full (and recombined) instruction id -> ids of it told in each of REPHRASINGS; the new
+    strings are appended to ds.instructions. Only a decomposition into 'pick up X', 'place it Y'
+    takes part."""
+    ids = set(ds.samples[ds.full_ids, SAMPLE_INSTR].tolist())
+    for alts in (ds.recombined or {}).values():
+        ids |= set(alts.tolist())
+    vocab = {s: i for i, s in enumerate(ds.instructions)}
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DecomposeWarning)
+        for i in sorted(ids):
+            subs = RuleDecomposer().decompose(ds.instructions[i])
+            pick, place = (subs + ["", ""])[:2]
+            if len(subs) == 2 and pick.startswith("pick up ") and place.startswith("place it "):
+                x, y = subtask_phrase(pick), subtask_phrase(place)
+                out[i] = np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab))
+                                   for t in REPHRASINGS])
+    ds.instructions.extend(list(vocab)[len(ds.instructions):])
+    return out
+
+
+def rephrase(instr: torch.Tensor, is_sub: torch.Tensor, alts: dict[int, np.ndarray], prob: float,
+             generator: torch.Generator) -> torch.Tensor:
+    """(B,) instruction ids -> the same with each full-demo sample that has rephrasings told,
+    with probability prob, in one of them drawn uniformly."""
+    draw, which = torch.rand(2, len(instr), generator=generator, device=generator.device).tolist()
+    out = instr.tolist()
+    for b, (i, sub) in enumerate(zip(out, is_sub.tolist())):
+        a = alts.get(i)
+        if a is not None and not sub and draw[b] < prob:
+            out[b] = int(a[int(which[b] * len(a))])
+    return torch.tensor(out, dtype=instr.dtype)
+
+
 # "At each training step, mini-batches are sampled from D_full and D_sub with a fixed ratio":
 # every batch holds exactly n_sub = round(r * B) sub-task samples (Python's round: half to even)
 # and B - n_sub full-demo samples. Each pool is walked in a fresh random permutation per pass,
@@ -1710,7 +1755,7 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
 # resumed from a checkpoint continues exactly as if it had never stopped.
 CKPT_FORMAT = "acvla-checkpoint-3"   # history in README, "Layout of a run"
 NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # change no weight
-BEFORE_FLAG = {"recombine": 0.0}   # a setting older runs lack, at the value they trained with
+BEFORE_FLAG = {"recombine": 0.0, "rephrase": 0.0}   # settings older runs lack, as they trained
 
 
 def recipe(train_config: TrainConfig | dict) -> dict:
@@ -1869,6 +1914,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         if not resume:
             set_aside(out, say)
 
+    rephrased = rephrasings(ds) if cfg.rephrase else {}       # before the vocabulary is built
     tokenizer = Tokenizer.build(ds.instructions)
     instr_tokens = tokenizer.encode(ds.instructions)                       # (n_instr, L)
     pcfg = cfg.policy_config(len(tokenizer), max(24, instr_tokens.shape[1]))
@@ -1933,6 +1979,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
             b = collate(ds, rows)
             instr = recombine(ds, rows, b["instr"], cfg.recombine, noise) if cfg.recombine \
                 else b["instr"]
+            if cfg.rephrase:
+                instr = rephrase(instr, b["is_sub"], rephrased, cfg.rephrase, noise)
             batch = model_inputs(b["third"], b["wrist"], b["state"], instr_tokens[instr],
                                  ds.stats, device, cfg.state_noise, noise)
             batch["mask_wrist"] = wrist_mask(b["mask_wrist"], mask_prob, noise).to(device)
@@ -2439,10 +2487,11 @@ def main(argv: list[str] | None = None) -> int:
 # evaluated on the same episodes; only the recipe differs. Finished rows are found on disk and
 # reused, so a run that stops picks up where it was, and --rows / --seeds add work to a table.
 ABLATION_ROWS = {      # Table 2: row -> TrainConfig overrides; raw / sub = which samples
-    "raw": dict(sub_ratio=0.0, mask=False, recombine=0.0),   # recombined instructions need the
-    "sub": dict(sub_ratio=1.0, mask=False, recombine=0.0),   # decomposer, and full-demo samples
+    # (recombined and rephrased instructions need the decomposer, and full-demo samples)
+    "raw": dict(sub_ratio=0.0, mask=False, recombine=0.0, rephrase=0.0),
+    "sub": dict(sub_ratio=1.0, mask=False, recombine=0.0, rephrase=0.0),
     "raw+sub": dict(sub_ratio=0.5, mask=False),
-    "raw+mask": dict(sub_ratio=0.0, mask=True, recombine=0.0),
+    "raw+mask": dict(sub_ratio=0.0, mask=True, recombine=0.0, rephrase=0.0),
     "raw+sub+mask": dict(sub_ratio=0.5, mask=True),
 }
 T_975 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26)  # Student t quantiles, df 1..9

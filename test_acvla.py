@@ -767,6 +767,32 @@ def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
     np.testing.assert_array_equal(plain.samples[:, [0, 1, 3, 4]], ds.samples[:, [0, 1, 3, 4]])
 
 
+def test_data_rephrased_instructions_keep_both_phrases_and_touch_full_demos_only():
+    instr = "pick up the red cube and place it on the plate"
+    demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
+    demo["meta"] = {"instruction": instr, "suite": "a"}
+    al = acvla.align_demo(demo, acvla.RuleDecomposer().decompose(instr), 1e-3,
+                          acvla.AlignConfig(eps=1e-3))
+    ds = acvla.build_dataset([demo], [al], horizon=8)
+    n = len(ds.instructions)
+    alts = acvla.rephrasings(ds)
+    assert [ds.instructions[a] for a in alts[0]] == [
+        "move the red cube on the plate", "take the red cube and set it on the plate",
+        "grab the red cube and drop it on the plate"]
+    assert len(alts) == 1 and len(ds.instructions) == n + 3       # sub-tasks are not rephrased
+    assert acvla.rephrasings(ds).keys() == alts.keys() and len(ds.instructions) == n + 3
+    ids = torch.from_numpy(ds.samples[:, acvla.SAMPLE_INSTR].copy())
+    is_sub = torch.from_numpy(ds.samples[:, acvla.SAMPLE_IS_SUB] == 1)
+    g = torch.Generator().manual_seed(0)
+    out = acvla.rephrase(ids, is_sub, alts, 1.0, g)
+    assert ((out != ids) == ~is_sub).all()                        # every full-demo sample, no other
+    assert set(out[~is_sub].tolist()) == set(alts[0].tolist())
+    assert torch.equal(acvla.rephrase(ids, is_sub, alts, 0.0, g), ids)
+    older = acvla.asdict(acvla.TrainConfig())                     # a run from before the flag
+    del older["rephrase"]
+    assert acvla.recipe(older) == acvla.recipe(acvla.TrainConfig(rephrase=0.0))
+
+
 def test_recipe_ignores_the_mask_share_when_nothing_is_masked():
     off = acvla.recipe(acvla.TrainConfig(mask=False))
     assert acvla.recipe(acvla.TrainConfig(mask=False, mask_prob=0.5)) == off  # raw's runs reused
