@@ -249,6 +249,7 @@ class TrainConfig:
         check(0 < self.mask_prob <= 1, f"--mask-prob {self.mask_prob}",
               "a probability in (0, 1]; --no-mask switches masking off")
         check(0 <= self.recombine <= 1, f"--recombine {self.recombine}", "a probability in [0, 1]")
+        check(0 <= self.rephrase <= 1, f"--rephrase {self.rephrase}", "a probability in [0, 1]")
         check(self.image_shift >= 0 and self.state_noise >= 0 and self.lr > 0,
               f"--image-shift {self.image_shift} --state-noise {self.state_noise} --lr {self.lr}",
               "shift and noise must be >= 0, the learning rate > 0")
@@ -1199,11 +1200,12 @@ def rephrasings(ds: DemoDataset) -> dict[int, np.ndarray]:
         warnings.simplefilter("ignore", DecomposeWarning)
         for i in sorted(ids):
             subs = RuleDecomposer().decompose(ds.instructions[i])
-            pick, place = (subs + ["", ""])[:2]
-            if len(subs) == 2 and pick.startswith("pick up ") and place.startswith("place it "):
-                x, y = subtask_phrase(pick), subtask_phrase(place)
-                out[i] = np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab))
-                                   for t in REPHRASINGS])
+            if len(subs) != 2 or not (subs[0].startswith("pick up ")
+                                      and subs[1].startswith("place it ")):
+                continue
+            x, y = subtask_phrase(subs[0]), subtask_phrase(subs[1])
+            out[i] = np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab))
+                               for t in REPHRASINGS])
     ds.instructions.extend(list(vocab)[len(ds.instructions):])
     return out
 
