@@ -12,8 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from acvla import T_975  # noqa: E402  Student t quantiles, df 1..9
+
 HERE = Path(__file__).resolve().parent
-T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
 
 
 def figures(name: str, seed: int) -> dict:
@@ -37,7 +39,7 @@ for k in ("In-D", "Val", "gap"):
     if not all(k in f for row in rows for f in row):
         continue
     v = np.array([row[-1][k] - (row[0][k] if len(names) == 2 else 0) for row in rows])
-    half = T95[len(v) - 1] * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
+    half = T_975[len(v) - 2] * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
     what, fmt = (f"{names[1]} - {names[0]}", "+.1f") if len(names) == 2 else (names[0], ".1f")
     print(f"{k:5s} {what}, seeds {seeds}: " + " / ".join(f"{x:{fmt}}" for x in v) +
           f"   mean {v.mean():{fmt}} [{v.mean() - half:{fmt}}, {v.mean() + half:{fmt}}]")
