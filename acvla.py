@@ -1041,6 +1041,7 @@ class DemoDataset:
     left_out: list[tuple[int, str]]  # (demo index, reason) of kept demos without sub-tasks
     segment: np.ndarray | None = None  # int8 (M,) sub-task index k of each step, -1 if none
     recombined: dict | None = None   # (full instr id, k) -> int64 ids of recombinations (below)
+    phrases: dict | None = None      # instr id -> (pick, place) phrases, one pick and one place
 
     @property
     def full_ids(self) -> np.ndarray:
@@ -1057,7 +1058,8 @@ class DemoDataset:
 def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
                   align: AlignConfig | None = None, recombine: bool = False) -> DemoDataset:
     """D_full and D_sub from demos and their alignments (align_demos); with recombine, also
-    each full instruction's recombinations per sub-task (recombinations, below).
+    each full instruction's recombinations per sub-task (recombinations, below); the phrases of
+    every instruction of one pick and one place, which rephrasings (below) reads.
 
     Demos that are empty, hold NaN/inf or have no usable instruction are dropped (.dropped);
     demos the aligner left out keep their full-demo samples (.left_out). The images are
@@ -1087,9 +1089,11 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
     actions = np.empty((M, ACTION_DIM), np.float32)                        # (M, 7)
     mask = np.empty(M, bool)                                               # (M,)
     segment = np.full(M, -1, np.int8)                                      # (M,)
-    alternatives = recombinations([demos[i] for i in keep], [alignments[i] for i in keep]) \
-        if recombine else {}
+    kept = [demos[i] for i in keep], [alignments[i] for i in keep]
+    pick_place = pick_place_phrases(*kept)
+    alternatives = recombinations(*kept) if recombine else {}
     recombined: dict[tuple[int, int], np.ndarray] = {}
+    phrases: dict[int, tuple[str, str]] = {}
     vocab: dict[str, int] = {}
     rows, episodes, left_out = [], [], []
     offset = 0
@@ -1106,14 +1110,17 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
         t = np.arange(offset, offset + T)                                  # (T,) global steps
         full = check_instruction(d["meta"]["instruction"])
         full_id = vocab.setdefault(full, len(vocab))
+        if full in pick_place:
+            phrases[full_id] = pick_place[full][1:]
         rows.append(np.stack([t, np.full(T, offset + T), np.full(T, full_id), mask[sl],
                               np.zeros(T)], axis=1))
         for k, s in enumerate(al.segments if al.ok else []):
             ts = np.arange(offset + s.start, offset + s.end)
             segment[ts] = k
-            alts = alternatives.get(full, {}).get(k, [])
+            alts = alternatives.get(full, {}).get(k, {})
             if alts:
                 recombined[full_id, k] = np.array([vocab.setdefault(a, len(vocab)) for a in alts])
+                phrases.update({vocab[a]: p for a, p in alts.items()})
             sub_id = vocab.setdefault(s.instruction, len(vocab))
             rows.append(np.stack([ts, np.full(len(ts), offset + s.end), np.full(len(ts), sub_id),
                                   mask[ts], np.ones(len(ts))], axis=1))
@@ -1122,7 +1129,7 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
     samples = np.concatenate(rows).astype(np.int64)                        # (n, 5)
     return DemoDataset(third, wrist, state, actions, mask, np.array(episodes, np.int64), samples,
                        list(vocab), compute_norm_stats(state, actions), horizon, dropped, left_out,
-                       segment, recombined)
+                       segment, recombined, phrases)
 
 
 # Recombined instructions (a relabelling of full-demo samples; TrainConfig.recombine). While the
@@ -1140,27 +1147,34 @@ def subtask_phrase(subtask: str) -> str:
     return subtask.split(" ", 2)[-1]
 
 
-def recombinations(demos: list[dict], alignments: list[Alignment]) -> dict[str, dict[int, list]]:
-    """Full instruction -> {sub-task k: the instruction with the OTHER sub-task's phrase swapped
-    for every other phrase of that kind in the same suite}. Only aligned demos of one pick and
-    one place whose phrases occur once each in the instruction take part."""
-    pairs = {}                                        # instruction -> (suite, pick, place)
+def pick_place_phrases(demos: list[dict], alignments: list[Alignment]) -> dict[str, tuple]:
+    """Full instruction -> (suite, pick phrase, place phrase), read from the decomposer's own
+    sub-instructions of aligned demos of one 'pick up X' and one 'place it Y'."""
+    out = {}
     for d, al in zip(demos, alignments):
-        instr = check_instruction(d["meta"]["instruction"])        # as build_dataset keys it
-        if al.ok and [s.phase for s in al.segments] == ["pick", "place"]:
-            phrases = [subtask_phrase(s.instruction) for s in al.segments]
-            if all(instr.lower().count(p) == 1 for p in phrases):
-                pairs[instr] = (d["meta"].get("suite", ""), *phrases)
+        subs = [s.instruction for s in al.segments] if al.ok else []
+        if len(subs) == 2 and subs[0].startswith("pick up ") and subs[1].startswith("place it "):
+            instr = check_instruction(d["meta"]["instruction"])    # as build_dataset keys it
+            out[instr] = (d["meta"].get("suite", ""), *map(subtask_phrase, subs))
+    return out
+
+
+def recombinations(demos: list[dict], alignments: list[Alignment]) -> dict[str, dict[int, dict]]:
+    """Full instruction -> {sub-task k: {the instruction with the OTHER sub-task's phrase swapped
+    for another phrase of that kind in the same suite: its (pick, place) phrases}}. Only
+    instructions whose two phrases occur once each in them take part."""
+    pairs = {i: p for i, p in pick_place_phrases(demos, alignments).items()
+             if all(i.lower().count(q) == 1 for q in p[1:])}
     pools: dict[tuple[str, int], set[str]] = {}       # (suite, 0 pick / 1 place) -> phrases
     for suite, *phrases in pairs.values():
         for j, p in enumerate(phrases):
             pools.setdefault((suite, j), set()).add(p)
     out = {}
     for instr, (suite, *phrases) in pairs.items():
-        low = instr.lower()
-        # during sub-task k the phrase of sub-task 1 - k is swapped
-        out[instr] = {k: [low.replace(phrases[1 - k], q) for q in
-                          sorted(pools[suite, 1 - k] - {phrases[1 - k]})] for k in (0, 1)}
+        # during sub-task k the phrase of sub-task j = 1 - k is swapped for q
+        out[instr] = {k: {instr.lower().replace(phrases[j], q): (q, phrases[1]) if j == 0
+                          else (phrases[0], q) for q in sorted(pools[suite, j] - {phrases[j]})}
+                      for k, j in ((0, 1), (1, 0))}
     return out
 
 
@@ -1188,24 +1202,12 @@ REPHRASINGS = ("move {x} {y}", "take {x} and set it {y}", "grab {x} and drop it 
 
 
 def rephrasings(ds: DemoDataset) -> dict[int, np.ndarray]:
-    """Full (and recombined) instruction id -> ids of it told in each of REPHRASINGS; the new
-    strings are appended to ds.instructions. Only a decomposition into 'pick up X', 'place it Y'
-    takes part."""
-    ids = set(ds.samples[ds.full_ids, SAMPLE_INSTR].tolist())
-    for alts in (ds.recombined or {}).values():
-        ids |= set(alts.tolist())
+    """Instruction id -> ids of it told in each of REPHRASINGS, for every full and recombined
+    instruction of one pick and one place (ds.phrases); the new strings are appended to
+    ds.instructions."""
     vocab = {s: i for i, s in enumerate(ds.instructions)}
-    out = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DecomposeWarning)
-        for i in sorted(ids):
-            subs = RuleDecomposer().decompose(ds.instructions[i])
-            if len(subs) != 2 or not (subs[0].startswith("pick up ")
-                                      and subs[1].startswith("place it ")):
-                continue
-            x, y = subtask_phrase(subs[0]), subtask_phrase(subs[1])
-            out[i] = np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab))
-                               for t in REPHRASINGS])
+    out = {i: np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab)) for t in REPHRASINGS])
+           for i, (x, y) in sorted((ds.phrases or {}).items())}
     ds.instructions.extend(list(vocab)[len(ds.instructions):])
     return out
 

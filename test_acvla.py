@@ -768,11 +768,10 @@ def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
 
 
 def test_data_rephrased_instructions_keep_both_phrases_and_touch_full_demos_only():
-    instr = "pick up the red cube and place it on the plate"
-    demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
-    demo["meta"] = {"instruction": instr, "suite": "a"}
-    al = acvla.align_demo(demo, acvla.RuleDecomposer().decompose(instr), 1e-3,
-                          acvla.AlignConfig(eps=1e-3))
+    demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)   # a verb the rules cannot read:
+    demo["meta"] = {"instruction": "bring the red cube to the plate", "suite": "a"}
+    subtasks = ["pick up the red cube", "place it on the plate"]     # the decomposer's own
+    al = acvla.align_demo(demo, subtasks, 1e-3, acvla.AlignConfig(eps=1e-3))
     ds = acvla.build_dataset([demo], [al], horizon=8)
     n = len(ds.instructions)
     alts = acvla.rephrasings(ds)
