@@ -20,7 +20,7 @@ RUNS = {"height": {0: "runs/ema/seed0", 1: "runs/ema/seed1", 2: "runs/v3h/raw+su
         **{name: {n: f"runs/{folder}/seed{n}" for n in range(7)} for name, folder in [
             ("rephrase0", "reph0"), ("rephrase02", "rephrase02"), ("rephrase", "rephrase"),
             ("rephrase02p", "reph02p"), ("long_full", "long_full"), ("long_sub", "long_sub"),
-            ("long_sub34", "long_sub34")]}}
+            ("long_sub34", "long_sub34"), ("lr6e-4", "lr6e4")]}}
 SPANS = ((1000, 3000), (10000, 12000))
 
 
