@@ -220,6 +220,8 @@ class TrainConfig:
     """std of Gaussian noise on the normalised state in training"""
     image_shift: int = 0
     """random shift of each training image by up to this many pixels (0 = off)"""
+    subgoal: float = 0.0
+    """weight of the training-only loss on where the hand goes next (SubgoalLoss; 0 = off)"""
     horizon: int = 8
     """H, actions per predicted chunk"""
     exec_steps: int = 2
@@ -250,6 +252,7 @@ class TrainConfig:
               "a probability in (0, 1]; --no-mask switches masking off")
         check(0 <= self.recombine <= 1, f"--recombine {self.recombine}", "a probability in [0, 1]")
         check(0 <= self.rephrase <= 1, f"--rephrase {self.rephrase}", "a probability in [0, 1]")
+        check(self.subgoal >= 0, f"--subgoal {self.subgoal}", "a loss weight >= 0; 0 = off")
         check(self.image_shift >= 0 and self.state_noise >= 0 and self.lr > 0,
               f"--image-shift {self.image_shift} --state-noise {self.state_noise} --lr {self.lr}",
               "shift and noise must be >= 0, the learning rate > 0")
@@ -1752,6 +1755,46 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
     return out.permute(0, 2, 3, 1).to(torch.uint8)
 
 
+def subgoal_vectors(ds: DemoDataset) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) xy (m) from each step's hand to where its demo's gripper command next changes (the
+    grasp during a pick, the release over the receptacle during a place), from the demo's own
+    poses; (M,) bool: a change follows (none after the last release)."""
+    vec, valid = np.zeros((len(ds.state), 2), np.float32), np.zeros(len(ds.state), bool)
+    for a, b in ds.episodes:
+        cmd = ds.actions[a:b, GRIPPER_DIM] > 0
+        change = np.flatnonzero(cmd[1:] != cmd[:-1]) + 1                 # first steps of a new command
+        nxt = np.searchsorted(change, np.arange(b - a), side="right")    # (T,) the next change
+        ok = nxt < len(change)
+        goal = ds.state[a + change[np.minimum(nxt, len(change) - 1)], :2] if len(change) else 0.0
+        vec[a:b] = np.where(ok[:, None], goal - ds.state[a:b, :2], 0.0)
+        valid[a:b] = ok
+    return vec, valid
+
+
+class SubgoalLoss(nn.Module):
+    """Training only: eq. 3 + weight * || W mean(third-person trunk tokens) - subgoal / 0.1 m ||^2.
+    The tokens the action head reads, after they have attended to the words, must say where the
+    hand goes next: for a place, the named receptacle as seen from the hand. W is not part of
+    the policy, so its inputs, weights and inference stay as they are (README, "Design choices")."""
+
+    def __init__(self, model: VLAPolicy, weight: float):
+        super().__init__()
+        self.model, self.weight = model, weight
+        self.head = nn.Linear(model.cfg.width, 2)
+        nn.init.zeros_(self.head.weight)                      # draws nothing: the policy's init stays
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, batch: dict, generator: torch.Generator) -> torch.Tensor:
+        seen = []                                             # the trunk's output, (B, 2Ni+Nt, C)
+        hook = self.model.trunk_norm.register_forward_hook(lambda m, i, o: seen.append(o))
+        loss = self.model(batch, generator)
+        hook.remove()
+        third = seen[0][:, :self.model.cfg.image_tokens].mean(1)           # (B, C)
+        err = ((self.head(third) - 10 * batch["subgoal"]) ** 2).sum(-1)    # (B,) in dm^2
+        valid = batch["subgoal_valid"].float()                             # (B,)
+        return loss + self.weight * (err * valid).sum() / valid.sum().clamp(min=1)
+
+
 # ==============================================================================================
 # Training: demos -> decompose -> align -> D_full + D_sub -> mixed batches -> eq. 3 -> AdamW, EMA
 # ==============================================================================================
@@ -1759,7 +1802,7 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
 # resumed from a checkpoint continues exactly as if it had never stopped.
 CKPT_FORMAT = "acvla-checkpoint-3"   # history in README, "Layout of a run"
 NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # change no weight
-BEFORE_FLAG = {"recombine": 0.0, "rephrase": 0.0}   # settings older runs lack, as they trained
+BEFORE_FLAG = {"recombine": 0.0, "rephrase": 0.0, "subgoal": 0.0}   # settings older runs lack, as they trained
 
 
 def recipe(train_config: TrainConfig | dict) -> dict:
@@ -1926,7 +1969,10 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     model = VLAPolicy(pcfg).to(device)
     params = list(model.parameters())
     ema = [p.detach().clone() for p in params] if cfg.ema else None
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    aux = SubgoalLoss(model, cfg.subgoal).to(device) if cfg.subgoal else None
+    subgoal, subgoal_valid = subgoal_vectors(ds)                           # (M, 2), (M,)
+    opt = torch.optim.AdamW(params + (list(aux.head.parameters()) if aux else []), lr=cfg.lr,
+                            weight_decay=cfg.weight_decay, fused=True)
     # -- resume: weights, optimiser, EMA and step; the batches and noise follow from the step --
     start = 0
     if resume and ckpt_path.exists():
@@ -1937,15 +1983,17 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         check(ck["vocab"] == tokenizer.vocab and ck["norm"] == ds.stats, f"--resume {ckpt_path}",
               f"the demos in {cfg.demos} are not the ones it was trained on")
         model.load_state_dict(ck["model"])
+        if aux:
+            aux.head.load_state_dict(ck["subgoal_head"])
         opt.load_state_dict(ck["optimizer"])
         for e, v in zip(ema or [], ck["ema"]):
             e.copy_(v)
         start = ck["step"]
         say(f"resumed {ckpt_path} at step {start}")
-    net = model
+    net = aux or model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
-        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
+        net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda"
                                       else None)
     per_rank = cfg.batch_size // world
     sampler = MixedSampler(ds.full_ids, ds.sub_ids, per_rank, cfg.sub_ratio,
@@ -1957,6 +2005,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
         if rank == 0:
             payload = dict(format=CKPT_FORMAT, step=step, model=model.state_dict(),
                            ema=[e.cpu() for e in ema or []], optimizer=opt.state_dict(),
+                           subgoal_head=aux.head.state_dict() if aux else None,
                            train_config=asdict(cfg), policy_config=asdict(pcfg),
                            vocab=tokenizer.vocab, norm=ds.stats, exec_steps=cfg.exec_steps,
                            control_hz=round(1 / sim_tasks.CONTROL_DT))
@@ -1965,7 +2014,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     say(f"training {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters on "
         f"{device}{f' x {world}' if world > 1 else ''}: {cfg.steps} steps, batch {cfg.batch_size}, "
         f"sub-task ratio {cfg.sub_ratio}, wrist mask "
-        f"{f'on (p = {cfg.mask_prob})' if cfg.mask else 'off'}")
+        f"{f'on (p = {cfg.mask_prob})' if cfg.mask else 'off'}"
+        f"{f', subgoal loss x {cfg.subgoal} (in the loss printed)' if aux else ''}")
     noise = torch.Generator(device=device)
     mask_prob = cfg.mask_prob if cfg.mask else 0.0
     t_log, losses = time.time(), []           # rate and ETA over the last log interval
@@ -1992,6 +2042,9 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                 batch["third"] = random_shift(batch["third"], cfg.image_shift, noise)
                 batch["wrist"] = random_shift(batch["wrist"], cfg.image_shift, noise)
             batch["actions"] = b["actions"].to(device)                     # (B, H, 7)
+            at = ds.samples[rows, SAMPLE_STEP]
+            batch["subgoal"] = torch.from_numpy(subgoal[at]).to(device)            # (B, 2) m
+            batch["subgoal_valid"] = torch.from_numpy(subgoal_valid[at]).to(device)  # (B,)
             lr = lr_at(step, cfg.lr, cfg.warmup, cfg.steps)
             for group in opt.param_groups:
                 group["lr"] = lr

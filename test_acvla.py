@@ -705,6 +705,18 @@ def _data_small_dataset(horizon=8):
     return demo, acvla.build_dataset([demo, demo], [al, al], horizon=horizon)
 
 
+def test_data_subgoal_vectors_point_to_the_next_gripper_change():
+    demo, ds = _data_small_dataset()
+    vec, valid = acvla.subgoal_vectors(ds)
+    x, T = demo["ee_pose"][:, 0], len(demo["actions"])
+    for a in (0, T):                                     # both copies of the demo
+        for t in range(T):
+            goal = 10 if t < 10 else 35 if t < 35 else None   # the grasp, then the release
+            assert valid[a + t] == (goal is not None), t
+            want = x[goal] - x[t] if goal is not None else 0.0
+            assert vec[a + t, 0] == pytest.approx(want, abs=1e-6) and vec[a + t, 1] == 0.0, t
+
+
 def test_data_chunks_pad_at_segment_end_with_zero_motion_and_last_gripper():
     actions = np.arange(10 * 7, dtype=np.float32).reshape(10, 7)
     chunk = acvla.gather_chunks(actions, np.array([5]), np.array([7]), 4)[0]   # (H, 7)
@@ -1280,6 +1292,20 @@ def test_train_resume_continues_exactly(_train_demos, tmp_path):
     # self-describing: a policy loads from the file alone
     policy = acvla.load_policy(straight)
     assert policy.image_size == 32 and policy.tokenizer.vocab == a["vocab"]
+
+
+def test_train_subgoal_loss_resumes_exactly_and_adds_no_policy_weight(_train_demos, tmp_path):
+    quiet = lambda *a, **k: None
+    plain = acvla.load_checkpoint(acvla.train(_train_cfg(_train_demos, tmp_path / "p"), log=quiet))
+    straight = acvla.load_checkpoint(acvla.train(_train_cfg(_train_demos, tmp_path / "a", subgoal=0.2),
+                                                 log=quiet))
+    cfg = _train_cfg(_train_demos, tmp_path / "b", subgoal=0.2)
+    acvla.train(cfg, stop_at=3, log=quiet)
+    resumed = acvla.load_checkpoint(acvla.train(cfg, resume=True, log=quiet))
+    assert straight["model"].keys() == plain["model"].keys()     # the policy is the same network
+    assert all(torch.equal(straight["model"][k], resumed["model"][k]) for k in plain["model"])
+    assert torch.equal(straight["subgoal_head"]["weight"], resumed["subgoal_head"]["weight"])
+    assert any(not torch.equal(straight["model"][k], plain["model"][k]) for k in plain["model"])
 
 
 def test_policy_noise_is_per_episode(_train_demos, tmp_path):
