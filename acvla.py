@@ -1802,7 +1802,7 @@ class SubgoalLoss(nn.Module):
 # resumed from a checkpoint continues exactly as if it had never stopped.
 CKPT_FORMAT = "acvla-checkpoint-3"   # history in README, "Layout of a run"
 NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # change no weight
-BEFORE_FLAG = {"recombine": 0.0, "rephrase": 0.0, "subgoal": 0.0}   # settings older runs lack, as they trained
+BEFORE_FLAG = {"recombine": 0.0, "rephrase": 0.0, "subgoal": 0.0}   # older runs lack, as trained
 
 
 def recipe(train_config: TrainConfig | dict) -> dict:
