@@ -1970,7 +1970,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
     params = list(model.parameters())
     ema = [p.detach().clone() for p in params] if cfg.ema else None
     aux = SubgoalLoss(model, cfg.subgoal).to(device) if cfg.subgoal else None
-    subgoal, subgoal_valid = subgoal_vectors(ds)                           # (M, 2), (M,)
+    subgoal, subgoal_valid = subgoal_vectors(ds) if aux else (None, None)  # (M, 2), (M,)
     opt = torch.optim.AdamW(params + (list(aux.head.parameters()) if aux else []), lr=cfg.lr,
                             weight_decay=cfg.weight_decay, fused=True)
     # -- resume: weights, optimiser, EMA and step; the batches and noise follow from the step --
@@ -2042,9 +2042,10 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                 batch["third"] = random_shift(batch["third"], cfg.image_shift, noise)
                 batch["wrist"] = random_shift(batch["wrist"], cfg.image_shift, noise)
             batch["actions"] = b["actions"].to(device)                     # (B, H, 7)
-            at = ds.samples[rows, SAMPLE_STEP]
-            batch["subgoal"] = torch.from_numpy(subgoal[at]).to(device)            # (B, 2) m
-            batch["subgoal_valid"] = torch.from_numpy(subgoal_valid[at]).to(device)  # (B,)
+            if aux:
+                at = ds.samples[rows, SAMPLE_STEP]
+                batch["subgoal"] = torch.from_numpy(subgoal[at]).to(device)          # (B, 2) m
+                batch["subgoal_valid"] = torch.from_numpy(subgoal_valid[at]).to(device)  # (B,)
             lr = lr_at(step, cfg.lr, cfg.warmup, cfg.steps)
             for group in opt.param_groups:
                 group["lr"] = lr
