@@ -220,7 +220,7 @@ class TrainConfig:
     """std of Gaussian noise on the normalised state in training"""
     image_shift: int = 0
     """random shift of each training image by up to this many pixels (0 = off)"""
-    subgoal: float = 0.0
+    subgoal: float = 0.2
     """weight of the training-only loss on where the hand goes next (SubgoalLoss; 0 = off)"""
     horizon: int = 8
     """H, actions per predicted chunk"""
@@ -1690,11 +1690,14 @@ class VLAPolicy(nn.Module):
 
     # -- training: eq. 3 -----------------------------------------------------------------------
     def forward(self, batch: dict, generator: torch.Generator) -> torch.Tensor:
-        """The flow-matching loss of eq. 3 on a model_inputs() batch with actions -> scalar,
-        averaged over batch, horizon and action dims (a constant rescale of ||.||^2)."""
-        A = batch["actions"]  # (B, H, D)
+        """The flow-matching loss of eq. 3 on a model_inputs() batch with actions -> scalar."""
         prefix = self.encode_prefix(batch["third"], batch["wrist"], batch["state"],
                                     batch["tokens"], batch.get("mask_wrist"))
+        return self.flow_loss(prefix, batch["actions"], generator)
+
+    def flow_loss(self, prefix: Prefix, A: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """eq. 3 for actions A (B, H, D) -> scalar, averaged over batch, horizon and action dims
+        (a constant rescale of ||.||^2)."""
         tau = sample_tau(A.shape[0], self.cfg, generator).to(A)  # (B,)
         eps = torch.randn(A.shape, generator=generator, device=generator.device).to(A)  # (B,H,D)
         t = tau[:, None, None]  # (B, 1, 1)
@@ -1785,11 +1788,11 @@ class SubgoalLoss(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, batch: dict, generator: torch.Generator) -> torch.Tensor:
-        seen = []                                             # the trunk's output, (B, 2Ni+Nt, C)
-        hook = self.model.trunk_norm.register_forward_hook(lambda m, i, o: seen.append(o))
-        loss = self.model(batch, generator)
-        hook.remove()
-        third = seen[0][:, :self.model.cfg.image_tokens].mean(1)           # (B, C)
+        m = self.model
+        prefix = m.encode_prefix(batch["third"], batch["wrist"], batch["state"],
+                                 batch["tokens"], batch.get("mask_wrist"))
+        loss = m.flow_loss(prefix, batch["actions"], generator)
+        third = prefix.tokens[:, :m.cfg.image_tokens].mean(1)              # (B, C)
         err = ((self.head(third) - 10 * batch["subgoal"]) ** 2).sum(-1)    # (B,) in dm^2
         valid = batch["subgoal_valid"].float()                             # (B,)
         return loss + self.weight * (err * valid).sum() / valid.sum().clamp(min=1)
@@ -2424,7 +2427,7 @@ def cmd_train(args) -> int:
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     log = [json.loads(line) for line in (ckpt.parent / "train_log.jsonl").read_text().splitlines()]
-    picks = [log[round(i * (len(log) - 1) / 4)] for i in range(5)]      # the curve in 5 numbers
+    picks = [log[i] for i in sorted({round(i * (len(log) - 1) / 4) for i in range(5)})]  # <= 5
     print("loss by step: " + ", ".join(f"{r['step']}: {r['loss']:.3f}" for r in picks))
     if args.eval_episodes == 0:
         return 0

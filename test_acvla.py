@@ -1296,7 +1296,8 @@ def test_train_resume_continues_exactly(_train_demos, tmp_path):
 
 def test_train_subgoal_loss_resumes_exactly_and_adds_no_policy_weight(_train_demos, tmp_path):
     quiet = lambda *a, **k: None
-    plain = acvla.load_checkpoint(acvla.train(_train_cfg(_train_demos, tmp_path / "p"), log=quiet))
+    plain = acvla.load_checkpoint(acvla.train(_train_cfg(_train_demos, tmp_path / "p", subgoal=0.0),
+                                              log=quiet))
     straight = acvla.load_checkpoint(acvla.train(_train_cfg(_train_demos, tmp_path / "a", subgoal=0.2),
                                                  log=quiet))
     cfg = _train_cfg(_train_demos, tmp_path / "b", subgoal=0.2)
