@@ -6,7 +6,8 @@ The training recipe of the AC-VLA paper, top to bottom, written to be read and c
               or any OpenAI-compatible LLM), and a proprioceptive aligner cuts each demo at
               gripper transitions and low-displacement chunks (eq. 2);
   sec. 3.2.2  mixed training: every mini-batch holds a fixed share r of sub-task samples; the
-              policy is pi0.5-style, a DiT action head trained by flow matching (eq. 3-4);
+              policy is pi0.5-style, a DiT action head trained by flow matching (eq. 3-4),
+              plus a training-only loss on where the hand goes next (SubgoalLoss, README);
   sec. 3.3    state-conditioned asymmetric masking: the wrist view is hidden from attention
               while the gripper holds an object, at training time only.
 The experiments (paper Tables 2-3, Figure 5, the instruction swap, speed) are in the appendix at
