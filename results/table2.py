@@ -39,8 +39,11 @@ if __name__ == "__main__":
     if len(sys.argv) != 2 or sys.argv[1] not in TABLES:
         sys.exit(f"usage: python results/table2.py {{{','.join(TABLES)}}}")
     name = sys.argv[1]
-    rows = {row: acvla.summarise_row([merged(paths, s) for s in SEEDS])
-            for row, paths in TABLES[name].items()}
+    done = {row: paths for row, paths in TABLES[name].items()
+            if all((ROOT / "results" / p.format(s)).exists() for p in paths for s in SEEDS)}
+    if len(done) < len(TABLES[name]):
+        print(f"not measured yet, left out: {', '.join(sorted(TABLES[name].keys() - done.keys()))}")
+    rows = {row: acvla.summarise_row([merged(paths, s) for s in SEEDS]) for row, paths in done.items()}
     summary = {"seeds": list(SEEDS), "episodes": 20, "steps": 12000, "demos": "data/demos",
                "rows": rows, "views": {}, "probe": {}, "claims": acvla.ablation_claims(rows)}
     out = ROOT / "results" / name
