@@ -228,7 +228,7 @@ class TrainConfig:
     exec_steps: int = 2
     """actions of each chunk executed before re-planning (rollouts only)"""
     seed: int = 0
-    """seeds demos, init, batches and noise"""
+    """seeds init, batches and noise (generated demos always use seed 0: one set for every seed)"""
     out: str = "runs/default"
     """run folder: checkpoint.pt, train_log.jsonl, eval.json"""
     device: str = "auto"
@@ -1869,12 +1869,14 @@ def lr_at(step: int, lr: float, warmup: int, steps: int) -> float:
 
 
 def ensure_demos(cfg: TrainConfig, log=print) -> Path:
-    """The demo folder, generated with the simulator's expert when it has no index.json."""
+    """The demo folder, generated with the simulator's expert when it has no index.json. Its
+    seed is 0 whatever cfg.seed: every seed of a recipe trains on the demos of
+    `python sim_tasks.py demos --out FOLDER --episodes N`, whichever seed ran first."""
     folder = Path(cfg.demos)
     if not (folder / "index.json").exists():
         log(f"generating {cfg.demos_per_task} expert demos per task into {folder} ...")
         sim_tasks.generate_demos(folder, sim_tasks.TRAIN_SUITES, cfg.demos_per_task,
-                                 cfg.image_size, cfg.seed, log=log)
+                                 cfg.image_size, seed=0, log=log)
     return folder
 
 

@@ -1263,6 +1263,16 @@ def _train_cfg(demos, out, **kw):
                                 **kw})
 
 
+def test_generated_demos_are_the_same_for_every_training_seed(_train_demos, tmp_path):
+    """A fresh folder made by `train --seed 3` holds seed 0's demos, so seeds share their data."""
+    cfg = _train_cfg(tmp_path / "demos", "unused", seed=3)
+    folder = acvla.ensure_demos(cfg, log=lambda *_: None)
+    names = sorted(p.name for p in folder.glob("*.npz"))
+    assert names == sorted(p.name for p in _train_demos.glob("*.npz"))
+    a, b = np.load(folder / names[0]), np.load(_train_demos / names[0])
+    assert np.array_equal(a["actions"], b["actions"]) and np.array_equal(a["third"], b["third"])
+
+
 def test_training_warns_on_demos_made_with_other_kicks(_train_demos, monkeypatch):
     import sim_tasks
     cfg, quiet = _train_cfg(_train_demos, "unused"), lambda *_: None
