@@ -2827,6 +2827,7 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
             log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
                 f"{time.time() - t0:.0f}s so far]")
             per_row.setdefault(row, []).append(res)
+            summary["seeds"] = sorted({s for s, _ in work[:i + 1]})   # finished, not asked for
             summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
             summary["claims"] = ablation_claims(summary["rows"])
             save()

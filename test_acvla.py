@@ -1604,6 +1604,23 @@ def test_interval95_wilson_and_student_t():
         assert all(type(x) is float for x in acvla.interval95(per_seed, episodes=10))
 
 
+def test_ablate_results_name_only_the_seeds_finished(tmp_path, monkeypatch):
+    """An ablation stopped after seed 0's rows: its files say seed 0, not the seeds asked for."""
+    import sim_tasks
+    done = {"episodes_per_seed": 1, "suites": {s: {"success": 0.5} for s in sim_tasks.SUITES}}
+
+    def trained_and_evaluated(cfg, *args, **kw):
+        if cfg.seed == 1:
+            raise KeyboardInterrupt                        # Ctrl-C during seed 1's training
+        return done
+    monkeypatch.setattr(acvla, "trained_and_evaluated", trained_and_evaluated)
+    with pytest.raises(KeyboardInterrupt):
+        acvla.ablate(acvla.TrainConfig(), rows=("raw", "raw+sub"), seeds=(0, 1), view_rows=(),
+                     probe_episodes=0, root=tmp_path / "runs", results=tmp_path, log=print)
+    assert json.loads((tmp_path / "ablation.json").read_text())["seeds"] == [0]
+    assert "seeds 0;" in (tmp_path / "ablation.md").read_text()
+
+
 def test_ablation_claims_read_the_numbers():
     def row(ind, ood, ci):
         return {"in_d": {"mean": ind, "ci95": (ind - .05, ind + .05)}, "ood": {"mean": ood, "ci95": ci}}
