@@ -1869,9 +1869,8 @@ def lr_at(step: int, lr: float, warmup: int, steps: int) -> float:
 
 
 def ensure_demos(cfg: TrainConfig, log=print) -> Path:
-    """The demo folder, generated with the simulator's expert when it has no index.json. Its
-    seed is 0 whatever cfg.seed: every seed of a recipe trains on the demos of
-    `python sim_tasks.py demos --out FOLDER --episodes N`, whichever seed ran first."""
+    """The demo folder, generated with the simulator's expert (seed 0, whatever cfg.seed: every
+    training seed shares one set, `sim_tasks.py demos`'s) when it has no index.json."""
     folder = Path(cfg.demos)
     if not (folder / "index.json").exists():
         log(f"generating {cfg.demos_per_task} expert demos per task into {folder} ...")
