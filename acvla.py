@@ -37,25 +37,24 @@ Conventions (the demo format of sim_tasks.save_demo):
 from __future__ import annotations
 
 import argparse
-import base64
 import collections
-import functools
-import html
 import http.client
 import inspect
 import json
 import math
 import os
+import platform
 import re
+import shlex
 import signal
+import subprocess
 import sys
 import threading
 import time
 import urllib.error
 import urllib.request
 import warnings
-from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Protocol
 
@@ -86,6 +85,29 @@ def write_atomic(path: str | Path, data) -> None:
     else:
         tmp.write_text(data)
     os.replace(tmp, path)
+
+
+def provenance() -> dict:
+    """What made a file, stored in every checkpoint and results file: the command line, the git
+    commit of this file's folder ('+dirty' with uncommitted changes), the CPU, torch's threads,
+    the date."""
+    def git(*args):
+        try:
+            return subprocess.run(["git", "-C", str(Path(__file__).resolve().parent), *args],
+                                  capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "HEAD") or "unknown (not a git checkout)"
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    cpu = platform.processor() or platform.machine()
+    if Path("/proc/cpuinfo").is_file():
+        cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
+                    if line.startswith("model name")), cpu)
+    return {"command": shlex.join([Path(sys.executable).name, *sys.argv]),
+            "commit": commit + ("+dirty" if dirty else ""), "cpu": cpu,
+            "threads": torch.get_num_threads(), "torch": str(torch.__version__),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %z")}
 
 
 @dataclass
@@ -207,20 +229,18 @@ class TrainConfig:
     """EMA decay of the weights that are evaluated and deployed; 0 = no EMA"""
     sub_ratio: float = 0.5
     """r, share of sub-task samples in every batch (0 = raw demos only, 1 = sub-tasks only)"""
-    mask: bool = True
-    """hide the wrist view of place-phase samples in training (sec. 3.3); --no-mask: raw"""
     mask_prob: float = 0.25
-    """chance that a place-phase sample is masked (README: why not 1)"""
+    """chance that a place-phase sample's wrist view is hidden (sec. 3.3; 0 = off, --no-mask)"""
     recombine: float = 0.5
     """chance that a full-demo sample's instruction is recombined (README; 0 = off)"""
+    recombine_pairs: str = "suite"
+    """'suite': any phrase of the suite; 'train': only (object, target) pairs a demo shows"""
     rephrase: float = 0.2
     """chance that a full-demo sample is told in other words, REPHRASINGS (README; 0 = off)"""
     proprio: str = "height"
     """state the policy sees: 'height' (opening + ee z), 'gripper' (opening), 'full' (+ ee pose)"""
     state_noise: float = 0.2
     """std of Gaussian noise on the normalised state in training"""
-    image_shift: int = 0
-    """random shift of each training image by up to this many pixels (0 = off)"""
     subgoal: float = 0.2
     """weight of the training-only loss on where the hand goes next (SubgoalLoss; 0 = off)"""
     horizon: int = 8
@@ -249,14 +269,14 @@ class TrainConfig:
         check(0 <= self.sub_ratio <= 1, f"--sub-ratio {self.sub_ratio}", "a share in [0, 1]")
         check(1 <= self.exec_steps <= self.horizon, f"--exec-steps {self.exec_steps}",
               f"between 1 and the horizon {self.horizon}")
-        check(0 < self.mask_prob <= 1, f"--mask-prob {self.mask_prob}",
-              "a probability in (0, 1]; --no-mask switches masking off")
+        check(0 <= self.mask_prob <= 1, f"--mask-prob {self.mask_prob}", "a probability in [0, 1]")
         check(0 <= self.recombine <= 1, f"--recombine {self.recombine}", "a probability in [0, 1]")
         check(0 <= self.rephrase <= 1, f"--rephrase {self.rephrase}", "a probability in [0, 1]")
         check(self.subgoal >= 0, f"--subgoal {self.subgoal}", "a loss weight >= 0; 0 = off")
-        check(self.image_shift >= 0 and self.state_noise >= 0 and self.lr > 0,
-              f"--image-shift {self.image_shift} --state-noise {self.state_noise} --lr {self.lr}",
-              "shift and noise must be >= 0, the learning rate > 0")
+        check(self.recombine_pairs in ("suite", "train"), f"--recombine-pairs "
+              f"{self.recombine_pairs}", "suite or train")
+        check(self.state_noise >= 0 and self.lr > 0, f"--state-noise {self.state_noise} --lr "
+              f"{self.lr}", "noise must be >= 0, the learning rate > 0")
         check(0 <= self.ema < 1, f"--ema {self.ema}", "a decay in [0, 1), e.g. 0.999; 0 = off")
         if isinstance(self.align, dict):               # as stored in a checkpoint
             self.align = AlignConfig(**self.align)
@@ -942,15 +962,6 @@ def align_demos(demos: list[dict], subtasks: list[list[str] | None],
     return [align_demo(d, s, fit.eps, cfg) for d, s in zip(demos, subtasks)], fit
 
 
-def boundary_errors(segments: list[Segment], truth: np.ndarray) -> np.ndarray | None:
-    """|predicted - true| boundary steps against a ground-truth per-step sub-task index (T,),
-    or None when the counts differ (then no pairing is meaningful)."""
-    truth = np.asarray(truth)
-    true_b = np.flatnonzero(truth[1:] != truth[:-1]) + 1
-    pred_b = np.array([s.start for s in segments[1:]], dtype=np.int64)
-    return np.abs(pred_b - true_b) if len(true_b) == len(pred_b) else None
-
-
 # ==============================================================================================
 # Datasets (sec. 3.2.2: D_full and D_sub) and the mixed sampler
 # ==============================================================================================
@@ -1060,9 +1071,10 @@ class DemoDataset:
 
 
 def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
-                  align: AlignConfig | None = None, recombine: bool = False) -> DemoDataset:
-    """D_full and D_sub from demos and their alignments (align_demos); with recombine, also
-    each full instruction's recombinations per sub-task (recombinations, below); the phrases of
+                  align: AlignConfig | None = None, recombine: str | None = None) -> DemoDataset:
+    """D_full and D_sub from demos and their alignments (align_demos); with recombine ('suite'
+    or 'train', TrainConfig.recombine_pairs), also each full instruction's recombinations per
+    sub-task (recombinations, below); the phrases of
     every instruction of one pick and one place, which rephrasings (below) reads.
 
     Demos that are empty, hold NaN/inf or have no usable instruction are dropped (.dropped);
@@ -1095,7 +1107,7 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
     segment = np.full(M, -1, np.int8)                                      # (M,)
     kept = [demos[i] for i in keep], [alignments[i] for i in keep]
     pick_place = pick_place_phrases(*kept)
-    alternatives = recombinations(*kept) if recombine else {}
+    alternatives = recombinations(*kept, recombine) if recombine else {}
     recombined: dict[tuple[int, int], np.ndarray] = {}
     phrases: dict[int, tuple[str, str]] = {}
     vocab: dict[str, int] = {}
@@ -1163,21 +1175,30 @@ def pick_place_phrases(demos: list[dict], alignments: list[Alignment]) -> dict[s
     return out
 
 
-def recombinations(demos: list[dict], alignments: list[Alignment]) -> dict[str, dict[int, dict]]:
+def recombinations(demos: list[dict], alignments: list[Alignment],
+                   pairs: str = "suite") -> dict[str, dict[int, dict]]:
     """Full instruction -> {sub-task k: {the instruction with the OTHER sub-task's phrase swapped
-    for another phrase of that kind in the same suite: its (pick, place) phrases}}. Only
-    instructions whose two phrases occur once each in them take part."""
-    pairs = {i: p for i, p in pick_place_phrases(demos, alignments).items()
+    for another phrase of that kind: its (pick, place) phrases}}. pairs = 'suite': any phrase
+    of the same suite, so the pairs no demo shows (a test or held-out instruction among them)
+    are said too; 'train': only a phrase that some demo pairs with the phrase kept, so every
+    string said is a (pick, place) pair of the demos. Only instructions whose two phrases occur
+    once each in them take part."""
+    whole = {i: p for i, p in pick_place_phrases(demos, alignments).items()
              if all(i.lower().count(q) == 1 for q in p[1:])}
-    pools: dict[tuple[str, int], set[str]] = {}       # (suite, 0 pick / 1 place) -> phrases
-    for suite, *phrases in pairs.values():
+
+    def pool(suite, j, phrases):     # the phrases that may stand in for phrases[j]
+        return (suite, j) if pairs == "suite" else (suite, j, phrases[1 - j])
+
+    pools: dict[tuple, set[str]] = {}
+    for suite, *phrases in whole.values():
         for j, p in enumerate(phrases):
-            pools.setdefault((suite, j), set()).add(p)
+            pools.setdefault(pool(suite, j, phrases), set()).add(p)
     out = {}
-    for instr, (suite, *phrases) in pairs.items():
+    for instr, (suite, *phrases) in whole.items():
         # during sub-task k the phrase of sub-task j = 1 - k is swapped for q
         out[instr] = {k: {instr.lower().replace(phrases[j], q): (q, phrases[1]) if j == 0
-                          else (phrases[0], q) for q in sorted(pools[suite, j] - {phrases[j]})}
+                          else (phrases[0], q)
+                          for q in sorted(pools[pool(suite, j, phrases)] - {phrases[j]})}
                       for k, j in ((0, 1), (1, 0))}
     return out
 
@@ -1564,6 +1585,14 @@ def time_embedding(tau: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([ang.sin(), ang.cos()], dim=-1).to(tau.dtype)  # (B, dim)
 
 
+def token_groups(cfg: PolicyConfig, num_words: int) -> dict[str, slice]:
+    """Slices of the head's keys [prefix | actions] per group, for L = num_words."""
+    Ni, Nt = cfg.image_tokens, 1 + num_words
+    ends = dict(third=Ni, wrist=2 * Ni, text=2 * Ni + Nt, state=2 * Ni + Nt + 1)
+    ends["actions"] = ends["state"] + cfg.horizon
+    return {g: slice(s, e) for (g, e), s in zip(ends.items(), [0, *list(ends.values())[:-1]])}
+
+
 class DiTBlock(nn.Module):
     """DiT block with adaLN-Zero (Peebles & Xie 2023) on the flow time tau.
 
@@ -1749,16 +1778,6 @@ def wrist_mask(place: torch.Tensor, mask_prob: float, generator: torch.Generator
     return place & (draw < mask_prob)
 
 
-def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """(B, S, S, 3) uint8 -> the same images moved by up to `pad` pixels (edge pixels repeat)."""
-    B, S = images.shape[:2]
-    padded = F.pad(images.permute(0, 3, 1, 2).float(), (pad,) * 4, mode="replicate")  # (B,3,S+2p,.)
-    dx, dy = torch.randint(0, 2 * pad + 1, (2, B), generator=generator,
-                           device=generator.device).tolist()
-    out = torch.stack([padded[b, :, dy[b]:dy[b] + S, dx[b]:dx[b] + S] for b in range(B)])  # (B,3,S,S)
-    return out.permute(0, 2, 3, 1).to(torch.uint8)
-
-
 def subgoal_vectors(ds: DemoDataset) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) xy (m) from each step's hand to where its demo's gripper command next changes (the
     grasp during a pick, the release over the receptacle during a place), from the demo's own
@@ -1804,17 +1823,13 @@ class SubgoalLoss(nn.Module):
 # ==============================================================================================
 # Every random draw comes from generators seeded by (seed, step) or by the seed alone, so a run
 # resumed from a checkpoint continues exactly as if it had never stopped.
-CKPT_FORMAT = "acvla-checkpoint-3"   # history in README, "Layout of a run"
+CKPT_FORMAT = "acvla-checkpoint-4"   # history in README, "Layout of a run"
 NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # change no weight
-BEFORE_FLAG = {"recombine": 0.0, "rephrase": 0.0, "subgoal": 0.0}   # older runs lack, as trained
 
 
 def recipe(train_config: TrainConfig | dict) -> dict:
     """The settings that make the weights: what --resume and the ablation's reuse compare."""
     d = asdict(train_config) if isinstance(train_config, TrainConfig) else dict(train_config)
-    d = {**BEFORE_FLAG, **d}
-    if not d.get("mask", True):
-        d.pop("mask_prob", None)       # unused without the mask: the same weights
     d["demos"] = os.path.abspath(d["demos"])   # data/demos and /repo/data/demos are one folder
     return {k: v for k, v in d.items() if k not in NOT_WEIGHTS}
 
@@ -1902,7 +1917,8 @@ def prepare_dataset(cfg: TrainConfig, decomposer: Decomposer, log=print) -> Demo
                       f"benchmark's; expect other numbers than README's")
     subtasks = decompose_demos(demos, decomposer)
     alignments, fit = align_demos(demos, subtasks, cfg.align)
-    ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=cfg.recombine > 0)
+    recombine = cfg.recombine_pairs if cfg.recombine else None
+    ds = build_dataset(demos, alignments, cfg.horizon, cfg.align, recombine=recombine)
     log(f"{len(demos)} demos, {len(ds.actions)} steps; {fit}")
     log(f"aligned {len(demos) - len(ds.left_out) - len(ds.dropped)} demos, left out "
         f"{len(ds.left_out)} (full-demo samples only), dropped {len(ds.dropped)}; "
@@ -2013,16 +2029,16 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                            subgoal_head=aux.head.state_dict() if aux else None,
                            train_config=asdict(cfg), policy_config=asdict(pcfg),
                            vocab=tokenizer.vocab, norm=ds.stats, exec_steps=cfg.exec_steps,
-                           control_hz=round(1 / sim_tasks.CONTROL_DT))
+                           control_hz=round(1 / sim_tasks.CONTROL_DT), made_by=made_by)
             write_atomic(ckpt_path, lambda tmp: torch.save(payload, tmp))
 
     say(f"training {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters on "
         f"{device}{f' x {world}' if world > 1 else ''}: {cfg.steps} steps, batch {cfg.batch_size}, "
         f"sub-task ratio {cfg.sub_ratio}, wrist mask "
-        f"{f'on (p = {cfg.mask_prob})' if cfg.mask else 'off'}"
+        f"{f'on (p = {cfg.mask_prob})' if cfg.mask_prob else 'off'}"
         f"{f', subgoal loss x {cfg.subgoal} (in the loss printed)' if aux else ''}")
     noise = torch.Generator(device=device)
-    mask_prob = cfg.mask_prob if cfg.mask else 0.0
+    made_by = provenance()                    # of the process that writes the checkpoints
     t_log, losses = time.time(), []           # rate and ETA over the last log interval
     logf = open(out / "train_log.jsonl", "a") if rank == 0 else None
     model.train()
@@ -2042,10 +2058,7 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                 instr = rephrase(instr, b["is_sub"], rephrased, cfg.rephrase, noise)
             batch = model_inputs(b["third"], b["wrist"], b["state"], instr_tokens[instr],
                                  ds.stats, device, cfg.state_noise, noise)
-            batch["mask_wrist"] = wrist_mask(b["mask_wrist"], mask_prob, noise).to(device)
-            if cfg.image_shift:
-                batch["third"] = random_shift(batch["third"], cfg.image_shift, noise)
-                batch["wrist"] = random_shift(batch["wrist"], cfg.image_shift, noise)
+            batch["mask_wrist"] = wrist_mask(b["mask_wrist"], cfg.mask_prob, noise).to(device)
             batch["actions"] = b["actions"].to(device)                     # (B, H, 7)
             if aux:
                 at = ds.samples[rows, SAMPLE_STEP]
@@ -2086,26 +2099,21 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
 # ==============================================================================================
 # Policy: a checkpoint driving a robot or the simulator (sim_tasks' BatchPolicy protocol)
 # ==============================================================================================
-VIEWS = ("both", "no_third", "no_wrist")
-
-
 class Policy:
     """Observation dicts + instructions -> one action per step, for one or many episodes.
 
     Chunks of H actions are sampled with K Euler steps (eq. 4) and the first exec_steps are
-    executed before re-planning. The wrist view is never masked at inference unless
-    mask_at_inference; `views` blanks a camera (paper Table 3). Each episode draws its flow
-    noise from its own generator, seeded by (seed, episode seed), so its actions do not depend
-    on which episodes share its batch.
+    executed before re-planning. The wrist view is never masked at inference (sec. 3.3).
+    Each episode draws its flow noise from its own generator, seeded by (seed, episode seed), so
+    its actions do not depend on which episodes share its batch.
     """
 
     def __init__(self, ck: dict, device="cpu", use_ema: bool = True, exec_steps: int | None = None,
-                 mask_at_inference: bool = False, views: str = "both", seed: int = 0):
+                 seed: int = 0):
         self.cfg = PolicyConfig(**ck["policy_config"])
         self.exec_steps = ck["exec_steps"] if exec_steps is None else exec_steps
         check(1 <= self.exec_steps <= self.cfg.horizon, f"--exec-steps {self.exec_steps}",
               f"between 1 and the horizon {self.cfg.horizon}")
-        check(views in VIEWS, f"--views {views}", f"choose from {', '.join(VIEWS)}")
         self.device = torch.device(device)
         self.model = VLAPolicy(self.cfg)
         self.model.load_state_dict(ck["model"])
@@ -2117,7 +2125,8 @@ class Policy:
         self.tokenizer = Tokenizer(ck["vocab"])
         self.stats = ck["norm"]
         self.image_size, self.control_hz = self.cfg.image_size, ck["control_hz"]
-        self.mask_at_inference, self.views, self.seed = mask_at_inference, views, seed
+        self.seed = seed
+        self.trained = {k: ck.get(k) for k in ("step", "train_config", "made_by")}
         self.queues: list[list[np.ndarray]] = []     # per episode: actions still to execute
         self.noise: list[torch.Generator] = []        # per episode: its flow-noise generator
 
@@ -2132,8 +2141,6 @@ class Policy:
         """obs (B dicts, sim_tasks.observation_spec), noise x_0 (B, H, 7) -> (B, H, 7) actions in
         robot units (delta m, delta rad, gripper -1/+1)."""
         third, wrist = (torch.from_numpy(np.stack([o[k] for o in obs])) for k in ("third", "wrist"))
-        if self.views != "both":                     # Table 3: a black camera
-            (third if self.views == "no_third" else wrist).zero_()
         state = np.stack([np.r_[o["ee_pose"], o["gripper"]] for o in obs])  # (B, 7) raw
         check(third.shape[1:] == (self.image_size, self.image_size, 3) and third.dtype ==
               torch.uint8 and wrist.shape == third.shape, f"camera images {tuple(third.shape)}",
@@ -2142,9 +2149,8 @@ class Policy:
         check(tokens.shape[1] <= self.cfg.max_text_len, f"an instruction of {tokens.shape[1]} "
               f"words", f"this policy reads at most {self.cfg.max_text_len}")
         x = model_inputs(third, wrist, state, tokens, self.stats, self.device)
-        mask = torch.full((len(obs),), self.mask_at_inference, device=self.device)
-        a = self.model.sample_actions(x["third"], x["wrist"], x["state"], x["tokens"], noise,
-                                      mask)                                 # (B, H, 7)
+        a = self.model.sample_actions(x["third"], x["wrist"], x["state"], x["tokens"],
+                                      noise)                                # (B, H, 7)
         a = unnormalise(a.float().cpu().numpy(), self.stats, "action")
         a[..., GRIPPER_DIM] = np.where(a[..., GRIPPER_DIM] > 0, 1.0, -1.0)
         return a
@@ -2233,8 +2239,8 @@ def timeline(al: Alignment, eps: float, truth: np.ndarray | None = None, width: 
 
 def print_alignment_report(demos: list[dict], subtasks: list, alignments: list[Alignment],
                            fit: EpsFit, show: int | None = None) -> None:
-    """What `align` prints: eps, demos aligned and left out (why), segment lengths, a timeline,
-    and, where demos carry ground-truth sub-task labels, the boundary error against them."""
+    """What `align` prints: eps, demos aligned and left out (why), segment lengths, a timeline
+    (with the simulator's sub-task labels where the demos carry them)."""
     print(fit)
     if fit.source != "given" and fit.separation < 0.5:
         print("  warning: log D is not clearly bimodal; check the timeline below or pass --eps")
@@ -2265,24 +2271,6 @@ def print_alignment_report(demos: list[dict], subtasks: list, alignments: list[A
     for s in al.segments:
         print(f"  [{s.start:4d}, {s.end:4d})  {s.phase:<6} {s.instruction}")
     print(timeline(al, fit.eps, truths[show] if show in has_truth else None))
-    if not has_truth:
-        return
-    errs, mismatched, n_true = [], 0, 0
-    for i in has_truth:
-        n_true += int((truths[i][1:] != truths[i][:-1]).sum())
-        e = boundary_errors(alignments[i].segments, truths[i]) if alignments[i].ok else None
-        mismatched += e is None and alignments[i].ok
-        errs += [] if e is None else [e]
-    e = np.concatenate(errs) if errs else np.zeros(0)
-    within = int((e <= 2).sum())
-    print(f"\nscore against the simulator's sub-task labels ({len(has_truth)} demos):")
-    if len(e):
-        print(f"  mean boundary error {e.mean():.2f} steps, max {int(e.max())}; within +-2 "
-              f"steps: {within} / {len(e)} = {100 * within / len(e):.1f}% of the aligned "
-              f"demos' boundaries (target >= 95%)")
-    print(f"  counting left-out and miscounted demos as misses: {within} / {n_true} = "
-          f"{100 * within / max(n_true, 1):.1f}% ({mismatched} aligned demo(s) with another "
-          f"sub-task count than the labels)")
 
 
 def field_docs(cls) -> dict[str, str]:
@@ -2339,10 +2327,11 @@ def print_results(name: str, res: dict, path: Path) -> None:
 
 def evaluate_policy(policy: Policy, suites, episodes: int, seeds, log=print,
                     paraphrased: bool = False, **extra) -> dict:
-    """sim_tasks.evaluate, with how the policy was run recorded next to its figures."""
+    """sim_tasks.evaluate, with how the policy was trained and run recorded next to its figures:
+    the checkpoint's step, training config and provenance ('trained'), this run's ('made_by')."""
     res = sim_tasks.evaluate(policy, suites, episodes, seeds, paraphrased, log=log)
-    return {**res, "views": policy.views, "mask_at_inference": policy.mask_at_inference,
-            "exec_steps": policy.exec_steps, **extra}
+    return {**res, "exec_steps": policy.exec_steps,
+            "trained": policy.trained, "made_by": provenance(), **extra}
 
 
 def cmd_decompose(args) -> int:
@@ -2447,13 +2436,10 @@ def cmd_eval(args) -> int:
     check(args.episodes >= 1, f"--episodes {args.episodes}", "must be >= 1")
     seeds = parse_ints(args.seeds, "--seeds")
     suites = sim_tasks.parse_suites(args.suites)
-    stem = "eval" if args.views == "both" else f"eval_{args.views}"
     out = Path(args.out) if args.out else Path(args.ckpt).with_name(
-        stem + ("_paraphrased" if args.paraphrase else "") + ".json")
+        "eval_paraphrased.json" if args.paraphrase else "eval.json")
     check(out.parent.is_dir(), f"--out {out}", f"the folder {out.parent} does not exist")
-    policy = load_policy(args.ckpt, pick_device(args.device), views=args.views,
-                         mask_at_inference=args.mask_at_inference, use_ema=not args.no_ema,
-                         exec_steps=args.exec_steps)
+    policy = load_policy(args.ckpt, pick_device(args.device), use_ema=not args.no_ema, exec_steps=args.exec_steps)
     res = evaluate_policy(policy, suites, args.episodes, seeds, paraphrased=args.paraphrase,
                           ckpt=str(args.ckpt))
     print_results(Path(args.ckpt).parent.name, res, out)
@@ -2497,6 +2483,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("train", help="train a policy (demos generated on first use), then evaluate")
     q.add_argument("--tiny", action="store_true", help="the tiny everything: a one-minute CPU run")
     add_config_flags(q, TrainConfig, TINY)
+    q.add_argument("--no-mask", dest="mask_prob", action="store_const", const=0.0,
+                   help="no wrist mask: the same as --mask-prob 0")
     add_config_flags(q.add_argument_group("aligner"), AlignConfig)
     q.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly")
     q.add_argument("--eval-episodes", type=int, default=None,
@@ -2510,8 +2498,6 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seeds", default="0", help="comma list of evaluation seeds")
     q.add_argument("--suites", default="train,val", help="comma list of suites, or all / train / "
                    "val / ood (ood: the test suites, once per final model)")
-    q.add_argument("--views", default="both", choices=VIEWS, help="blank a camera (Table 3)")
-    q.add_argument("--mask-at-inference", action="store_true", help="hide the wrist view always")
     q.add_argument("--no-ema", action="store_true", help="raw weights instead of the EMA")
     q.add_argument("--paraphrase", action="store_true", help="tell every task its instruction in "
                    "LIBERO's other phrasing (one-object suites)")
@@ -2519,796 +2505,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="actions executed per chunk before re-planning (default: as trained)")
     q.add_argument("--device", default="auto", help="auto (cuda -> mps -> cpu), cpu, cuda, ...")
     q.add_argument("--out", default=None, help="results JSON (default: eval.json next to the "
-                   "checkpoint; eval_VIEWS.json for another --views, eval_paraphrased.json)")
+                   "checkpoint; eval_paraphrased.json with --paraphrase)")
     q.set_defaults(func=cmd_eval)
-    add_experiment_commands(sub)
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(command, args) -> int:
+    """command(args) -> its exit code; bad input ends in one line and exit 2, Ctrl-C or a kill
+    in 'interrupted' and 130, never a traceback (every command line of the project)."""
     warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.default_int_handler)   # a kill stops as Ctrl-C does
     try:
-        return args.func(args)
+        return command(args)
     except ValueError as e:        # bad flags, files or data: one clear line, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except BrokenProcessPool:      # an `ablate --jobs` worker was killed (out of memory, kill -9)
-        print("error: a worker process died (out of memory?); the others saved their step; run "
-              "the same command to resume", file=sys.stderr)
-        return 1
 
 
-# ==============================================================================================
-# Appendix: the paper's experiments (Table 2 rows, Table 3 views, Figure 5 probe), the
-# instruction swap and the speed benchmark. Nothing above this line depends on it.
-# ==============================================================================================
-# Every ablation row trains from the same demos for the same steps with the same seeds and is
-# evaluated on the same episodes; only the recipe differs. Finished rows are found on disk and
-# reused, so a run that stops picks up where it was, and --rows / --seeds add work to a table.
-ABLATION_ROWS = {      # Table 2: row -> TrainConfig overrides; raw / sub = which samples
-    # (recombined and rephrased instructions need the decomposer, and full-demo samples)
-    "raw": dict(sub_ratio=0.0, mask=False, recombine=0.0, rephrase=0.0),
-    "sub": dict(sub_ratio=1.0, mask=False, recombine=0.0, rephrase=0.0),
-    "raw+sub": dict(sub_ratio=0.5, mask=False),
-    "raw+mask": dict(sub_ratio=0.0, mask=True, recombine=0.0, rephrase=0.0),
-    "raw+sub+mask": dict(sub_ratio=0.5, mask=True),
-}
-T_975 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26)  # Student t quantiles, df 1..9
-
-
-def interval95(per_seed: list[float], episodes: int) -> tuple[float, float]:
-    """95% interval of a success rate. Several seeds: Student t over the seed means (seed-to-seed
-    spread is the larger noise). One seed: Wilson score interval over its `episodes` trials."""
-    n, m = len(per_seed), float(np.mean(per_seed))
-    if n >= 2:
-        half = (T_975[n - 2] if n - 2 < len(T_975) else 1.96) * float(np.std(per_seed, ddof=1))
-        return max(0.0, m - half / n ** 0.5), min(1.0, m + half / n ** 0.5)
-    z2 = 1.96 ** 2
-    centre = (m + z2 / (2 * episodes)) / (1 + z2 / episodes)
-    half = 1.96 * math.sqrt(m * (1 - m) / episodes + z2 / (4 * episodes ** 2)) / (1 + z2 / episodes)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
-                          suites=sim_tasks.SUITES, log=print) -> dict:
-    """Train cfg (resuming a partial run, reusing a finished one), then evaluate it on
-    evaluation seed 0, so that rows are compared on identical episodes; both are reused when
-    their recipe() fingerprint, exec_steps, episodes, views and suites match."""
-    ckpt = Path(cfg.out) / "checkpoint.pt"
-    path = ckpt.with_name("eval.json" if views == "both" else f"eval_{views}.json")
-    res = json.loads(path.read_text()) if path.exists() else {}
-    if (res.get("format") == CKPT_FORMAT and recipe(res["train_config"]) == recipe(cfg)
-            and (res["exec_steps"], res["episodes_per_seed"], res["views"], sorted(res["suites"]))
-            == (cfg.exec_steps, episodes, views, sorted(suites))):
-        log(f"{cfg.out}: reusing {path.name}")
-        return res
-    ck = load_checkpoint(ckpt) if ckpt.exists() else None
-    if not (ck and ck["step"] >= cfg.steps and recipe(ck["train_config"]) == recipe(cfg)):
-        train(cfg, resume=True, log=log)
-    log(f"evaluating {ckpt} ({views}, {episodes} episodes per task) ...")
-    policy = load_policy(ckpt, pick_device(cfg.device), views=views, exec_steps=cfg.exec_steps)
-    res = evaluate_policy(policy, suites, episodes, (0,), log, train_config=asdict(cfg),
-                          format=CKPT_FORMAT)
-    write_atomic(path, json.dumps(res, indent=1))
-    return res
-
-
-def trained_and_evaluated_args(args: tuple) -> dict:
-    """trained_and_evaluated(*args), for a process pool's map."""
-    return trained_and_evaluated(*args)
-
-
-def summarise_row(per_seed: list[dict]) -> dict:
-    """evaluate() results of one row, one per seed -> means, per-seed values, 95% intervals."""
-    out = {}
-    for key, suites in (("in_d", sim_tasks.TRAIN_SUITES), ("spatial_ood", ("spatial_ood",)),
-                        ("goal_ood", ("goal_ood",)), ("ood", sim_tasks.OOD_SUITES),
-                        ("spatial_val", ("spatial_val",)), ("goal_val", ("goal_val",)),
-                        ("val", sim_tasks.VAL_SUITES)):
-        vals = [float(np.mean([r["suites"][s]["success"] for s in suites])) for r in per_seed]
-        n = per_seed[0]["episodes_per_seed"] * sum(len(sim_tasks.TASKS[s]) for s in suites)
-        out[key] = {"mean": float(np.mean(vals)), "per_seed": vals, "ci95": interval95(vals, n)}
-    return out
-
-
-def ablation_claims(rows: dict[str, dict]) -> list[tuple[str, bool, str]]:
-    """The paper's Table 2 claims, checked on the measured rows: (claim, holds, the numbers)."""
-    def m(row, key):
-        return 100 * rows[row][key]["mean"]
-
-    claims = []
-    if {"raw", "raw+sub+mask"} <= rows.keys():
-        gain = m("raw+sub+mask", "ood") - m("raw", "ood")
-        claims.append(("raw+sub+mask beats raw on OOD by >= 20 points", gain >= 20,
-                       f"{m('raw+sub+mask', 'ood'):.1f} vs {m('raw', 'ood'):.1f} ({gain:+.1f})"))
-        d_ind = m("raw+sub+mask", "in_d") - m("raw", "in_d")
-        claims.append(("raw+sub+mask loses at most 3 In-D points to raw", d_ind >= -3,
-                       f"{m('raw+sub+mask', 'in_d'):.1f} vs {m('raw', 'in_d'):.1f} ({d_ind:+.1f})"))
-        lo_best, hi_raw = rows["raw+sub+mask"]["ood"]["ci95"][0], rows["raw"]["ood"]["ci95"][1]
-        claims.append(("their OOD 95% intervals are apart", lo_best > hi_raw,
-                       f"lower {100 * lo_best:.1f} vs upper {100 * hi_raw:.1f}"))
-    for a, b in (("raw", "raw+mask"), ("raw", "raw+sub"), ("raw+sub", "raw+sub+mask")):
-        if {a, b} <= rows.keys():
-            claims.append((f"OOD: {a} < {b}", m(a, "ood") < m(b, "ood"),
-                           f"{m(a, 'ood'):.1f} vs {m(b, 'ood'):.1f}"))
-    if {"raw", "sub"} <= rows.keys():
-        claims.append(("sub-only collapses In-D (>= 10 points below raw)",
-                       m("raw", "in_d") - m("sub", "in_d") >= 10,
-                       f"{m('sub', 'in_d'):.1f} vs {m('raw', 'in_d'):.1f}"))
-        claims.append(("OOD: raw < sub", m("raw", "ood") < m("sub", "ood"),
-                       f"{m('raw', 'ood'):.1f} vs {m('sub', 'ood'):.1f}"))
-    return claims
-
-
-PROBE_GROUPS = ("wrist", "third", "text", "state")
-
-
-def token_groups(cfg: PolicyConfig, num_words: int) -> dict[str, slice]:
-    """Slices of the head's keys [prefix | actions] per group, for L = num_words."""
-    Ni, Nt = cfg.image_tokens, 1 + num_words
-    ends = dict(third=Ni, wrist=2 * Ni, text=2 * Ni + Nt, state=2 * Ni + Nt + 1)
-    ends["actions"] = ends["state"] + cfg.horizon
-    return {g: slice(s, e) for (g, e), s in zip(ends.items(), [0, *list(ends.values())[:-1]])}
-
-
-class AttentionProbe(Policy):
-    """A Policy that logs, for every chunk planned with closed fingers (the mask's state
-    condition), the DiT head's attention per key token of each group: averaged over layers, K
-    Euler steps, heads and action queries (the paper averages DiT maps over layers, sec. 3.3),
-    then over the attendable tokens of the group (a masked key has weight exactly 0)."""
-
-    def __init__(self, ck: dict, **kw):
-        super().__init__(ck, **kw)
-        self.log: list[dict] = []
-        for blk in self.model.head:
-            blk.record = []
-
-    def predict_chunks(self, obs, instructions, noise):
-        actions = super().predict_chunks(obs, instructions, noise)
-        w = torch.stack([torch.stack(blk.record) for blk in self.model.head])  # (d,K,B,nh,H,N)
-        w = w.mean(dim=(0, 1, 3, 4))                                          # (B, Np+H)
-        for blk in self.model.head:
-            blk.record.clear()
-        groups = token_groups(self.cfg, self.tokenizer.encode(instructions).shape[1])
-        for i, o in enumerate(obs):
-            if o["gripper"] < AlignConfig.opening_threshold:
-                self.log.append({g: float(w[i, sl].sum() / max(int((w[i, sl] > 0).sum()), 1))
-                                 for g, sl in groups.items()})
-        return actions
-
-
-def probe_attention(ckpts: list[str], suites, episodes: int = 5, device: str = "cpu",
-                    exec_steps: int | None = None) -> dict:
-    """Figure 5 (right): AttentionProbe's per-token weights over the rollouts of the suites,
-    averaged over place-phase chunks and over the checkpoints (seeds) given."""
-    sums, chunks = dict.fromkeys(PROBE_GROUPS, 0.0), 0
-    for ckpt in ckpts:
-        probe = AttentionProbe(load_checkpoint(ckpt), device=pick_device(device),
-                               exec_steps=exec_steps)
-        for task in sim_tasks.all_tasks(suites):
-            sim_tasks.rollout(probe, task.id, [20_000_000 + 1000 * task.index + i
-                                               for i in range(episodes)])
-        for rec in probe.log:
-            chunks += 1
-            for g in PROBE_GROUPS:
-                sums[g] += rec[g]
-    return {**{g: v / max(chunks, 1) for g, v in sums.items()}, "chunks": chunks}
-
-
-def format_probe_row(name: str, p: dict) -> str:
-    """One probe_attention() result -> a Markdown table row, weights x 100."""
-    return f"| {name} | " + " | ".join(f"{100 * p[g]:.2f}" for g in PROBE_GROUPS) + \
-        f" | {p['chunks']} |"
-
-
-def trained_place_instruction(task: sim_tasks.Task) -> str:
-    """The instruction of the first training task of the same scene that places in this
-    one-step task's receptacle: words a policy was trained to follow for this place."""
-    if len(task.steps) != 1:
-        raise ValueError(f"{task.id}: the instruction swap needs a one pick-and-place task")
-    for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES):
-        if t.scene == task.scene and len(t.steps) == 1 and t.steps[0][1] == task.steps[0][1]:
-            return t.instruction
-    raise ValueError(f"{task.id}: no training task of scene '{task.scene}' places in "
-                     f"{task.steps[0][1]}")
-
-
-def swap_test(policy: Policy, suites=sim_tasks.VAL_SUITES, episodes: int = 10,
-              swap_after: int = 10, log=print) -> dict:
-    """Does the place follow the words? Every task is rolled out twice on the same episodes: told
-    its own instruction throughout, and told the trained instruction for its receptacle once the
-    object is held. -> {task id: outcome counts of both}."""
-    out = {}
-    for task in sim_tasks.all_tasks(suites):
-        seeds = sim_tasks.eval_episode_seeds(task, episodes)
-        swapped_in, counts = trained_place_instruction(task), {}
-        for name, place in (("own", None), ("swapped", swapped_in)):
-            outcomes = [o for o, _ in sim_tasks.rollout(policy, task.id, seeds, swap_after=swap_after,
-                                                        place_instruction=place)]
-            counts[name] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
-        out[task.id] = {"instruction": task.instruction, "swapped_in": swapped_in, **counts}
-        own, sw = (counts[k].get("success", 0) for k in ("own", "swapped"))
-        log(f"  {task.id:14s} success {own}/{episodes} own, {sw}/{episodes} swapped   "
-            f"own: {counts['own']}   swapped: {counts['swapped']}\n"
-            f"  {'':14s} own \"{task.instruction}\" -> swapped in \"{swapped_in}\"")
-    return out
-
-
-def format_ablation(summary: dict) -> str:
-    """ablate's summary -> Markdown: Table 2, its claims, Table 3, the Figure 5 probe."""
-    def cell(s, key):           # intervals on the aggregates only; "-": older results lack it
-        if key not in s:
-            return "-"
-        (lo, hi), m = s[key]["ci95"], f"{100 * s[key]['mean']:.1f}"
-        return f"{m} [{100 * lo:.0f}, {100 * hi:.0f}]" if key in ("in_d", "val", "ood") else m
-
-    lines = ["Table 2 (success %, mean [95% interval]; seeds " + ", ".join(map(str, summary["seeds"]))
-             + f"; {summary['episodes']} episodes per task and seed)", "",
-             "| Row | Raw | Sub | Mask | In-D | Spatial-Val | Goal-Val | Val | Spatial-OOD | "
-             "Goal-OOD | OOD mean | per seed In-D / Val / OOD |", "|---" * 12 + "|"]
-    for row, s in summary["rows"].items():
-        o = ABLATION_ROWS[row]
-        marks = ["x" if b else "" for b in (o["sub_ratio"] < 1, o["sub_ratio"] > 0, o["mask"])]
-        keys = [k for k in ("in_d", "val", "ood") if k in s]
-        per = "; ".join(" / ".join(f"{100 * s[k]['per_seed'][i]:.0f}" for k in keys)
-                        for i in range(len(s["in_d"]["per_seed"])))
-        cells = [cell(s, k) for k in ("in_d", "spatial_val", "goal_val", "val", "spatial_ood",
-                                      "goal_ood", "ood")]
-        lines.append(f"| {row} | {' | '.join(marks)} | {' | '.join(cells)} | {per} |")
-    if summary["claims"]:
-        lines += ["", "Paper claims, as measured here:", ""]
-        lines += [f"- [{'holds' if ok else 'does not hold'}] {c}: {nums}"
-                  for c, ok, nums in summary["claims"]]
-    if summary.get("views"):
-        lines += ["", "Table 3 (camera views at inference, success %, mean over seeds)", "",
-                  "| Row | Views | Spatial | Goal | Object | Long |", "|---|---|---|---|---|---|"]
-        for row, by_view in summary["views"].items():
-            for view, suites in by_view.items():
-                lines.append(f"| {row} | {view} | " + " | ".join(
-                    f"{100 * suites[k]:.1f}" for k in sim_tasks.TRAIN_SUITES) + " |")
-    if summary.get("probe"):
-        lines += ["", "Figure 5 (right): mean attention weight per token of the action tokens, "
-                  "place phase of validation episodes (x 100)", "",
-                  "| Row | wrist | third-person | text | state | place-phase chunks |",
-                  "|---|---|---|---|---|---|"]
-        lines += [format_probe_row(row, p) for row, p in summary["probe"].items()]
-    return "\n".join(lines)
-
-
-def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: int = 10,
-           view_rows=("raw",), probe_episodes: int = 5, root="runs/ablation",
-           results="results", jobs: int = 1, log=print) -> dict:
-    """Train and evaluate every (row, seed) not already on disk, then the view ablation and the
-    attention probe; write results/ablation.json and .md after every finished piece of work."""
-    unknown = [r for r in rows if r not in ABLATION_ROWS]
-    check(not unknown, f"--rows {','.join(unknown)}", f"choose from {', '.join(ABLATION_ROWS)}")
-    root, results = Path(root), Path(results)
-    name = "ablation_tiny" if base.tiny else "ablation"
-    summary = {"seeds": list(seeds), "episodes": episodes, "steps": base.steps,
-               "demos": base.demos, "rows": {}, "views": {}, "probe": {}, "claims": []}
-    t0 = time.time()
-
-    def row_config(row, seed):
-        return replace(base, **ABLATION_ROWS[row], seed=seed, out=str(root / row / f"seed{seed}"))
-
-    def save():
-        summary["wall_s"] = round(time.time() - t0)
-        write_atomic(results / f"{name}.json", json.dumps(summary, indent=1))
-        write_atomic(results / f"{name}.md", format_ablation(summary) + "\n")
-        write_atomic(results / f"{name}.svg", picture_ablation(summary))
-
-    work = [(seed, row) for seed in seeds for row in rows]
-    log(f"== ablation: {len(work)} (row, seed) runs, {jobs} at a time")
-    calls = [(row_config(row, seed), episodes, "both", sim_tasks.SUITES,
-              functools.partial(print, f"[{row} seed {seed}]") if jobs > 1 else log)
-             for seed, row in work]
-    pool = None
-    if jobs > 1:
-        # rows side by side in processes of cores / jobs threads each: on a small CPU that gets
-        # more samples/s out of it than one run on every core (README, "Speed")
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-        ensure_demos(base, log)                       # once, before the runs share the folder
-        threads = max(1, torch.get_num_threads() // jobs)
-        # not multiprocessing.Pool: a killed worker breaks this pool (map raises), never hangs it
-        pool = ProcessPoolExecutor(jobs, multiprocessing.get_context("spawn"),
-                                   initializer=torch.set_num_threads, initargs=(threads,))
-        runs = pool.map(trained_and_evaluated_args, calls)
-    else:
-        runs = (trained_and_evaluated(*c) for c in calls)
-    per_row: dict[str, list[dict]] = {}
-    try:
-        for i, ((seed, row), res) in enumerate(zip(work, runs)):
-            log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
-                f"{time.time() - t0:.0f}s so far]")
-            per_row.setdefault(row, []).append(res)
-            summary["seeds"] = sorted({s for s, _ in work[:i + 1]})   # finished, not asked for
-            summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
-            summary["claims"] = ablation_claims(summary["rows"])
-            save()
-    finally:       # done, Ctrl-C, a kill or a dead worker: the others end their step, save, stop
-        if pool:
-            for worker in multiprocessing.active_children():
-                worker.terminate()
-            pool.shutdown(cancel_futures=True)
-    for row in [r for r in view_rows if r in rows]:
-        by_view = {"both": per_row[row]}
-        for view in ("no_third", "no_wrist"):
-            by_view[view] = [trained_and_evaluated(row_config(row, s), episodes, view,
-                                                   sim_tasks.TRAIN_SUITES, log=log) for s in seeds]
-        summary["views"][row] = {v: {k: float(np.mean([r["suites"][k]["success"] for r in rs]))
-                                     for k in sim_tasks.TRAIN_SUITES} for v, rs in by_view.items()}
-        save()
-    for row in [r for r in ("raw", "raw+sub+mask") if r in rows and probe_episodes]:
-        ckpts = [row_config(row, s).out + "/checkpoint.pt" for s in seeds]
-        summary["probe"][row] = probe_attention(ckpts, sim_tasks.VAL_SUITES, probe_episodes,
-                                                base.device, base.exec_steps)
-        save()
-    log(format_ablation(summary))
-    log(f"written to {results / name}.json and .md ({time.time() - t0:.0f}s)")
-    return summary
-
-
-def random_model_batch(cfg: PolicyConfig, B: int, g: torch.Generator, L: int = 12) -> dict:
-    """Random inputs that follow the model's input contract (benchmarks and tests)."""
-    S = cfg.image_size
-    return dict(third=torch.randint(0, 256, (B, S, S, 3), generator=g, dtype=torch.uint8),
-                wrist=torch.randint(0, 256, (B, S, S, 3), generator=g, dtype=torch.uint8),
-                state=torch.randn(B, cfg.state_dim, generator=g),
-                tokens=torch.randint(2, cfg.vocab_size, (B, L), generator=g),
-                actions=torch.randn(B, cfg.horizon, cfg.action_dim, generator=g),
-                mask_wrist=torch.rand(B, generator=g) < 0.3)
-
-
-def bench_model(cfg: PolicyConfig, batch: int = 32, iters: int = 20, plain: bool = False) -> dict:
-    """Medians on random inputs: ms per action chunk (sample_actions, batch 1, K Euler steps) and
-    training samples/s (loss, backward, clip, optimiser, EMA: train()'s step, or with plain the
-    textbook PyTorch one). Run it alone: other jobs on the same cores inflate both a lot."""
-    g = torch.Generator().manual_seed(0)
-    model = VLAPolicy(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=not plain)
-    ema = [p.detach().clone() for p in model.parameters()]
-    one, data = random_model_batch(cfg, 1, g), random_model_batch(cfg, batch, g)
-    lat, step = [], []
-    for _ in range(5 + 5 * iters):  # the first 5 warm up allocator and kernels
-        t0 = time.perf_counter()
-        model.sample_actions(one["third"], one["wrist"], one["state"], one["tokens"],
-                             torch.randn(1, cfg.horizon, cfg.action_dim, generator=g))
-        lat.append(time.perf_counter() - t0)
-    for _ in range(3 + iters):
-        t0 = time.perf_counter()
-        if plain:                                   # the textbook loop, for --compare
-            loss = model(data, g)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=False)
-            opt.step()
-            with torch.no_grad():
-                for e, p in zip(ema, model.parameters()):
-                    e.lerp_(p, 1e-3)
-        else:
-            optimise(model, opt, list(model.parameters()), ema, data, g, 1.0, 0.999)
-        step.append(time.perf_counter() - t0)
-    return dict(params=sum(p.numel() for p in model.parameters()),
-                ms_per_chunk=1e3 * float(np.median(lat[5:])),
-                train_samples_per_s=batch / float(np.median(step[3:])))
-
-
-def profile_train_step(cfg: PolicyConfig, batch: int = 32, iters: int = 10) -> dict[str, float]:
-    """Where a step of train() goes, ms per step (means after 3 warm-up steps): collate and
-    model_inputs on a synthetic dataset of the default's size, each part of the forward pass
-    (module hooks), backward, gradient clipping, optimiser, EMA."""
-    rng, S, M = np.random.default_rng(0), cfg.image_size, 22000
-    samples = np.zeros((M, 5), np.int64)
-    samples[:, SAMPLE_STEP], samples[:, SAMPLE_END] = np.arange(M), M
-    images = rng.integers(0, 256, (M, S, S, 3), np.uint8)
-    ds = DemoDataset(images, images.copy(), np.zeros((M, 7), np.float32),
-                     np.zeros((M, 7), np.float32), np.zeros(M, bool), np.array([[0, M]]), samples,
-                     ["put the red cube in the bowl"], compute_norm_stats(np.zeros((2, 7)),
-                     np.zeros((2, 7))), cfg.horizon, [], [])
-    model, g = VLAPolicy(cfg), torch.Generator().manual_seed(0)
-    params = list(model.parameters())
-    opt = torch.optim.AdamW(params, lr=1e-4, fused=True)
-    ema = [p.detach().clone() for p in params]
-    total: dict[str, float] = {}
-
-    def add(name, seconds):
-        total[name] = total.get(name, 0.0) + seconds
-
-    def timed(name, fn):
-        t0 = time.perf_counter()
-        out = fn()
-        add(name, time.perf_counter() - t0)
-        return out
-
-    parts = {"third CNN": [model.cam_third], "wrist CNN": [model.cam_wrist],
-             "text + FiLM reader": [model.text, model.film_reader],
-             "trunk": list(model.trunk), "DiT head": list(model.head)}
-    for name, modules in parts.items():
-        for m in modules:            # a module's forward time, from its pre-hook to its hook
-            m.register_forward_pre_hook(lambda mod, _: setattr(mod, "t0", time.perf_counter()))
-            m.register_forward_hook(lambda mod, *_, n=name: add(n, time.perf_counter() - mod.t0))
-    tokens = torch.randint(2, cfg.vocab_size, (batch, 8))
-    for i in range(3 + iters):
-        if i == 3:
-            total.clear()            # the first 3 steps warm up
-        b = timed("collate", lambda: collate(ds, rng.integers(0, M, batch)))
-        x = timed("model_inputs", lambda: model_inputs(b["third"], b["wrist"], b["state"], tokens,
-                                                       ds.stats, "cpu", 0.2, g))
-        x.update(actions=b["actions"], mask_wrist=b["mask_wrist"])
-        loss = timed("forward (all)", lambda: model(x, g))
-        opt.zero_grad(set_to_none=True)
-        timed("backward", loss.backward)
-        timed("clip", lambda: torch.nn.utils.clip_grad_norm_(params, 1.0, foreach=True))
-        timed("optimiser", opt.step)
-        with torch.no_grad():
-            timed("EMA", lambda: update_ema(ema, params, 0.999))
-    return {k: 1e3 * v / iters for k, v in total.items()}
-
-
-def profile_evaluation(policy: Policy, suites, episodes: int) -> dict[str, float]:
-    """Where an evaluation goes, wall-clock seconds: the policy (act_batch) and the rest, the
-    envs stepping in their threads plus the harness (sim_tasks.py bench splits an env step)."""
-    spent, act_batch = [0.0], policy.act_batch
-
-    def timed_act_batch(*args):
-        t0 = time.perf_counter()
-        out = act_batch(*args)
-        spent[0] += time.perf_counter() - t0
-        return out
-
-    policy.act_batch = timed_act_batch
-    t0 = time.perf_counter()
-    res = sim_tasks.evaluate(policy, suites, episodes, log=lambda *_: None)
-    total = time.perf_counter() - t0
-    return {"policy": spent[0], "envs and harness": total - spent[0], "total": total,
-            "episodes": sum(len(sim_tasks.TASKS[s]) * episodes for s in suites),
-            "success": res["avg"]}
-
-
-# ---- Pictures: README's figures as SVG (text), camera frames embedded as PNG ----------------
-PHASE_COLOURS = {"pick": "#4c78a8", "place": "#e45756", "release": "#f2a541", "other": "#9d9d9d",
-                 "open": "#4c78a8", "closed": "#e45756", "gripper": "#555555"}
-
-
-def svg_document(width: int, height: int, body: list[str]) -> str:
-    """An SVG page of width x height px on white, 11 px sans-serif text."""
-    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
-            f'viewBox="0 0 {width} {height}" font-family="sans-serif" font-size="11">\n'
-            f'<rect width="{width}" height="{height}" fill="white"/>\n' + "\n".join(body)
-            + "\n</svg>\n")
-
-
-def svg_text(x: float, y: float, text: str, **style) -> str:
-    attrs = "".join(f' {k.replace("_", "-")}="{v}"' for k, v in style.items())
-    return f'<text x="{x:.1f}" y="{y:.1f}"{attrs}>{html.escape(str(text))}</text>'
-
-
-def svg_rect(x: float, y: float, w: float, h: float, fill: str, **style) -> str:
-    attrs = "".join(f' {k.replace("_", "-")}="{v}"' for k, v in style.items())
-    return f'<rect x="{x:.1f}" y="{y:.1f}" width="{w:.1f}" height="{h:.1f}" fill="{fill}"{attrs}/>'
-
-
-def svg_image(x: float, y: float, size: float, image: np.ndarray) -> str:
-    """An (S, S, 3) uint8 frame drawn size x size px, its pixels kept sharp."""
-    data = base64.b64encode(sim_tasks.png_bytes(image)).decode()
-    return (f'<image x="{x}" y="{y}" width="{size}" height="{size}" '
-            f'href="data:image/png;base64,{data}" style="image-rendering:pixelated"/>')
-
-
-def picture_scenes(image_size: int = 128, size: int = 128) -> str:
-    """Every suite's scene at the start of its first task's first evaluation episode, from both
-    cameras, with the task's instruction."""
-    body = [svg_text(8, 14, "third-person camera", font_weight="bold"),
-            svg_text(size + 16, 14, "wrist camera", font_weight="bold")]
-    for row, suite in enumerate(sim_tasks.SUITES):
-        task, y = sim_tasks.TASKS[suite][0], 22 + row * (size + 8)
-        env = sim_tasks.TaskEnv(task, image_size)
-        obs = env.reset(sim_tasks.eval_episode_seeds(task, 1)[0])
-        env.close()
-        body += [svg_image(8, y, size, obs["third"]), svg_image(size + 16, y, size, obs["wrist"]),
-                 svg_text(2 * size + 28, y + 16, f"suite {suite}", font_weight="bold"),
-                 svg_text(2 * size + 28, y + 32, f'"{task.instruction}"')]
-    return svg_document(2 * size + 470, 30 + len(sim_tasks.SUITES) * (size + 8), body)
-
-
-def label_runs(labels: list) -> list[tuple[int, int, object]]:
-    """[a, a, b, b, b] -> [(0, 2, a), (2, 5, b)]: the runs of equal labels, end exclusive."""
-    starts = [t for t in range(len(labels)) if t == 0 or labels[t] != labels[t - 1]]
-    return [(s, e, labels[s]) for s, e in zip(starts, starts[1:] + [len(labels)])]
-
-
-def picture_timeline(al: Alignment, eps: float, title: str, truth=None) -> str:
-    """timeline() as a picture: D(A_t) against eps (log scale), then bands for the gripper, the
-    aligner's phases and the ground-truth sub-tasks, and a line at every cut."""
-    T, x0, W = len(al.closed), 90, 700
-    top = math.log10(max(float(al.disp.max()), eps) * 2)
-
-    def sx(t):
-        return x0 + W * t / T
-
-    def sy(d):                                 # D from 1e-4 m/step (bottom) to 2 x max (top)
-        return 150 - 120 * (math.log10(max(d, 1e-4)) + 4) / (top + 4)
-
-    bands = [("gripper", ["gripper" if c else None for c in al.closed])]
-    if al.phase is not None:
-        bands.append(("phase", [STEP_PHASES[p] for p in al.phase]))
-    if truth is not None:
-        bands.append(("truth", ["pick" if i % 2 == 0 else "place" for i in truth]))
-    bottom = 165 + 18 * len(bands)
-    pts = " ".join(f"{sx(t):.1f},{sy(d):.1f}" for t, d in enumerate(al.disp))
-    body = [svg_text(x0, 16, title, font_weight="bold"),
-            f'<polyline points="{pts}" fill="none" stroke="black"/>',
-            f'<line x1="{x0}" x2="{x0 + W}" y1="{sy(eps):.1f}" y2="{sy(eps):.1f}" '
-            f'stroke="#e45756" stroke-dasharray="4 3"/>',
-            svg_text(x0 - 6, sy(eps) + 4, f"eps {1e3 * eps:.2g} mm", text_anchor="end"),
-            svg_text(x0 - 6, 40, "D(A_t)", text_anchor="end"),
-            svg_text(x0 - 6, 52, "(log)", text_anchor="end")]
-    for i, (name, labels) in enumerate(bands):
-        body.append(svg_text(x0 - 6, 175 + 18 * i, name, text_anchor="end"))
-        body += [svg_rect(sx(s), 165 + 18 * i, sx(e) - sx(s), 12, PHASE_COLOURS[lab])
-                 for s, e, lab in label_runs(labels) if lab is not None]
-    used = {s.start for s in al.segments[1:]}
-    for c in al.cuts:
-        dash = "" if c.step in used else ' stroke-dasharray="2 3"'
-        body.append(f'<line x1="{sx(c.step):.1f}" x2="{sx(c.step):.1f}" y1="28" y2="{bottom}" '
-                    f'stroke="#333"{dash}/>')
-    body += [svg_text(sx(t), bottom + 14, t, text_anchor="middle") for t in range(0, T, 20)]
-    body += [svg_text(x0, bottom + 32, "gripper: dark = closed; phase and truth: blue pick, red "
-                      "place (the wrist-masked steps), orange release;"),
-             svg_text(x0, bottom + 46, "solid line: a cut the segments use, dashed: a cut found "
-                      "but unused; ticks: steps at 20 Hz")]
-    return svg_document(x0 + W + 20, bottom + 56, body)
-
-
-def picture_ablation(summary: dict) -> str:
-    """Table 2 as grouped bars: success % per row and suite group, whiskers the 95% intervals."""
-    rows, bw, gap, x0 = list(summary["rows"].items()), 18, 30, 50
-    groups = [g for g in (("in_d", "In-D", "#4c78a8"), ("val", "Val", "#b279a2"),
-                          ("spatial_ood", "Spatial-OOD", "#f2a541"), ("goal_ood", "Goal-OOD",
-                          "#e45756"), ("ood", "OOD mean", "#54a24b")) if g[0] in rows[0][1]]
-    width = x0 + len(rows) * (len(groups) * bw + gap) + 10
-
-    def sy(p):                                 # a success rate in [0, 1] -> y
-        return 240 - 190 * p
-
-    seeds = ", ".join(map(str, summary["seeds"]))
-    body = [svg_text(x0, 16, f"Table 2: success % (seeds {seeds}, {summary['episodes']} episodes "
-                     f"per task and seed)", font_weight="bold")]
-    body += [svg_rect(x0 + i * 90, 24, 10, 10, c) for i, (_, _, c) in enumerate(groups)]
-    body += [svg_text(x0 + i * 90 + 14, 33, n) for i, (_, n, _) in enumerate(groups)]
-    for p in (0, 0.25, 0.5, 0.75, 1):
-        body += [f'<line x1="{x0}" x2="{width - 10}" y1="{sy(p)}" y2="{sy(p)}" stroke="#ddd"/>',
-                 svg_text(x0 - 6, sy(p) + 4, f"{100 * p:.0f}", text_anchor="end")]
-    for i, (row, s) in enumerate(rows):
-        xr = x0 + gap / 2 + i * (len(groups) * bw + gap)
-        for j, (key, _, colour) in enumerate(groups):
-            m, (lo, hi), x = s[key]["mean"], s[key]["ci95"], xr + j * bw + bw / 2 - 1
-            whisker = f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="#000"/>'
-            body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour), whisker]
-        body.append(svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"))
-    body.append(svg_text(x0, 274, "whiskers: 95% intervals (Wilson, or Student t over seeds)"))
-    return svg_document(max(width, x0 + 90 * len(groups) + 30), 282, body)   # room for the legend
-
-
-def record_rollout(policy: Policy, task_id: str, seed: int, after: int = 8) -> tuple[dict, str]:
-    """One episode of a policy in the demo format (frames, ee_pose, gripper, actions,
-    meta.instruction), so the aligner can cut it, and TaskEnv.outcome()'s name. It runs `after`
-    steps past the episode's end: a success ends at the release, which the debounce would drop."""
-    env = sim_tasks.TaskEnv(task_id, policy.image_size)
-    obs, keys, t_end = env.reset(seed), ("third", "wrist", "ee_pose", "gripper"), None
-    policy.reset([seed])
-    rec: dict[str, list] = {k: [] for k in (*keys, "actions")}
-    while t_end is None or len(rec["actions"]) < t_end + after:
-        action = policy.act(obs, env.task.instruction)
-        for k in keys:
-            rec[k].append(obs[k])
-        rec["actions"].append(action)
-        obs, _, done = env.step(action)
-        if done and t_end is None:
-            t_end, outcome = len(rec["actions"]), env.outcome()[0]
-    env.close()
-    return {**{k: np.stack(v) for k, v in rec.items()},
-            "meta": {"instruction": env.task.instruction}}, outcome
-
-
-def picture_filmstrip(episodes: list[tuple[str, dict, str]], eps: float, frames: int = 8,
-                      size: int = 80) -> str:
-    """Rollouts (title, record_rollout's demo, outcome) as rows of evenly spaced frames, the
-    third-person view above the wrist view, each with its step and the aligner's phase of the
-    rollout; a red frame marks the place phase, whose wrist view training hides (sec. 3.3)."""
-    body, row_h = [], 2 * size + 58
-    for r, (title, demo, outcome) in enumerate(episodes):
-        instruction, y = demo["meta"]["instruction"], 8 + r * row_h
-        al = align_demo(demo, RuleDecomposer().decompose(instruction), eps, AlignConfig())
-        closed = gripper_closed(demo, AlignConfig())
-        body += [svg_text(8, y + 10, f"{title} -> {outcome}", font_weight="bold"),
-                 svg_text(8, y + 24, f'"{instruction}"' + ("" if al.ok else
-                          "  (left out by the aligner; the labels show the gripper)"))]
-        for i, t in enumerate(np.linspace(0, len(closed) - 1, frames).round().astype(int)):
-            x = 8 + i * (size + 6)
-            phase = STEP_PHASES[al.phase[t]] if al.ok else ("closed" if closed[t] else "open")
-            body += [svg_image(x, y + 30, size, demo["third"][t]),
-                     svg_image(x, y + 32 + size, size, demo["wrist"][t]),
-                     svg_text(x, y + 44 + 2 * size, f"t={t} {phase}", fill=PHASE_COLOURS[phase])]
-            if phase == "place":
-                body.append(svg_rect(x + 1.5, y + 33.5 + size, size - 3, size - 3, "none",
-                                     stroke="#e45756", stroke_width=3))
-    body += [svg_text(8, 10 + len(episodes) * row_h, "top: third-person view, bottom: wrist "
-                      "view; red frame: the place phase, whose wrist view is hidden in training"),
-             svg_text(8, 24 + len(episodes) * row_h, "(at inference the policy always sees it); "
-                      "phase: the aligner's cut of the rollout itself (eps of the training demos)")]
-    return svg_document(8 + frames * (size + 6), 32 + len(episodes) * row_h, body)
-
-
-def cmd_pictures(args) -> int:
-    out, written = Path(args.out), []
-
-    def save(name, svg_text_):
-        write_atomic(out / name, svg_text_)
-        written.append(str(out / name))
-
-    demos = sim_tasks.load_demo_dir(args.demos)
-    check(0 <= args.show < len(demos), f"--show {args.show}", f"a demo index 0..{len(demos) - 1}")
-    alignments, fit = align_demos(demos, decompose_demos(demos, RuleDecomposer()), AlignConfig())
-    save("scenes.svg", picture_scenes(args.image_size))
-    d = demos[args.show]
-    save("timeline.svg", picture_timeline(alignments[args.show], fit.eps, f"demo {args.show}: "
-                                          f'"{d["meta"]["instruction"]}"', d.get("subtask")))
-    if args.ablation:
-        save("ablation.svg", picture_ablation(json.loads(Path(args.ablation).read_text())))
-    if args.ckpt:
-        policy, strip = load_policy(args.ckpt, pick_device(args.device)), []
-        for task_id, want_success in ((args.ind_task, True), (args.ood_task, False)):
-            task = sim_tasks.get_task(task_id)
-            for seed in sim_tasks.eval_episode_seeds(task, args.tries):
-                demo, outcome = record_rollout(policy, task_id, seed)
-                if outcome == "success" or not want_success:
-                    break
-            strip.append((f"{task.suite} (episode seed {seed})", demo, outcome))
-        save("filmstrip.svg", picture_filmstrip(strip, fit.eps))
-    print("wrote " + ", ".join(written))
-    return 0
-
-
-def cmd_ablate(args) -> int:
-    base = config_from_args(TrainConfig, args, **(TINY if args.tiny else {}))
-    root = args.root or ("runs/ablation_tiny" if args.tiny else "runs/ablation")
-    episodes = args.eval_episodes if args.eval_episodes is not None else 2 if args.tiny else 10
-    check(episodes >= 1 and args.jobs >= 1, f"--eval-episodes {episodes} --jobs {args.jobs}",
-          "both must be >= 1")
-    unknown = [r for r in args.view_rows.split(",") if r and r not in ABLATION_ROWS]
-    check(not unknown, f"--view-rows {','.join(unknown)}", f"choose from {', '.join(ABLATION_ROWS)}")
-    ablate(base, [r.strip() for r in args.rows.split(",")], parse_ints(args.seeds, "--seeds"),
-           episodes, [r for r in args.view_rows.split(",") if r], args.probe_episodes, root,
-           args.results or (root if args.tiny else "results"), args.jobs)
-    return 0
-
-
-def cmd_probe(args) -> int:
-    print(f"attention per token of the action tokens, place phase, suites {args.suites} (x 100)")
-    print("| Checkpoint | " + " | ".join(PROBE_GROUPS) + " | place-phase chunks |")
-    print("|---|" + "---|" * (len(PROBE_GROUPS) + 1))
-    for ckpt in args.ckpt:
-        p = probe_attention([ckpt], sim_tasks.parse_suites(args.suites), args.episodes, args.device)
-        print(format_probe_row(ckpt, p))
-    return 0
-
-
-def cmd_swap(args) -> int:
-    check(args.after >= 1 and args.episodes >= 1, f"--after {args.after} --episodes "
-          f"{args.episodes}", "both must be >= 1")
-    policy = load_policy(args.ckpt, pick_device(args.device), exec_steps=args.exec_steps)
-    print(f"instruction swap after {args.after} closed steps, {args.episodes} episodes per task")
-    res = swap_test(policy, sim_tasks.parse_suites(args.suites), args.episodes, args.after)
-    if args.out:
-        write_atomic(Path(args.out), json.dumps({"ckpt": str(args.ckpt), "episodes": args.episodes,
-                                                 "swap_after": args.after, "tasks": res}, indent=1))
-    return 0
-
-
-def cmd_bench(args) -> int:
-    torch.set_num_threads(args.threads or torch.get_num_threads())
-    vocab = len(Tokenizer.build([t.instruction for t in sim_tasks.all_tasks()]))
-    cfg = TrainConfig(**(TINY if args.tiny else {})).policy_config(vocab, 24)
-    print(f"{'tiny' if args.tiny else 'default'} model, {torch.get_num_threads()} threads, "
-          f"{'alternating with the plain PyTorch step, ' if args.compare else ''}"
-          f"{args.repeats} run(s):")
-    for rep in range(args.repeats):
-        for plain in ((False, True) if args.compare else (False,)):
-            r = bench_model(cfg, batch=args.batch_size, plain=plain)
-            print(f"  {'plain' if plain else 'train()'} step: {r['train_samples_per_s']:6.0f} "
-                  f"samples/s at batch {args.batch_size};  inference {r['ms_per_chunk']:5.1f} ms "
-                  f"per chunk (H={cfg.horizon}, K={cfg.num_euler_steps}, batch 1)")
-    if args.profile:
-        print(f"where a training step goes (batch {args.batch_size}, ms, medians):")
-        for name, ms in profile_train_step(cfg, args.batch_size).items():
-            print(f"  {name:20s} {ms:7.2f}")
-    if args.ckpt:
-        suites = sim_tasks.parse_suites(args.suites)
-        p = profile_evaluation(load_policy(args.ckpt), suites, args.episodes)
-        print(f"where an evaluation goes ({p['episodes']} episodes of {', '.join(suites)}, "
-              f"{p['total']:.1f} s, success {100 * p['success']:.1f}%):")
-        for name in ("policy", "envs and harness"):
-            print(f"  {name:16s} {p[name]:6.1f} s  {100 * p[name] / p['total']:4.0f}%")
-    return 0
-
-
-def add_experiment_commands(sub) -> None:
-    """The appendix's subcommands: ablate, probe, swap, pictures, bench."""
-    q = sub.add_parser("ablate", help="paper Tables 2-3 and Figure 5: train and evaluate every "
-                       "recipe row with the same data, steps and episodes (resumable)")
-    q.add_argument("--tiny", action="store_true", help="tiny rows, a smoke run of the whole table")
-    q.add_argument("--rows", default=",".join(ABLATION_ROWS), help="comma list of rows")
-    q.add_argument("--seeds", default="0", help="comma list of training seeds")
-    q.add_argument("--eval-episodes", "--episodes", type=int, default=None,
-                   help="episodes per task and seed (default 10, tiny 2)")
-    q.add_argument("--steps", type=int, default=None, help="training steps of every row")
-    q.add_argument("--demos", default=None, help="demo folder shared by every row")
-    q.add_argument("--device", default=None, help="auto (cuda -> mps -> cpu), cpu, cuda, ...")
-    q.add_argument("--view-rows", default="raw", help="rows also evaluated without each camera "
-                   "(Table 3); empty for none")
-    q.add_argument("--probe-episodes", type=int, default=5,
-                   help="validation episodes per task for the attention probe; 0 = skip")
-    q.add_argument("--root", default=None, help="run folders (default runs/ablation[_tiny])")
-    q.add_argument("--results", default=None, help="where ablation.json/.md go (default results/)")
-    q.add_argument("--jobs", type=int, default=1, help="rows trained side by side, each on "
-                   "cores / jobs threads (2 on a 2-core CPU: README, Speed)")
-    q.set_defaults(func=cmd_ablate)
-
-    q = sub.add_parser("probe", help="attention per token on wrist / third-person / text "
-                       "during the place phase (paper Figure 5, right)")
-    q.add_argument("--ckpt", action="append", required=True, help="repeat to compare checkpoints")
-    q.add_argument("--suites", default="val", help="comma list of suites, or all / train / val "
-                   "/ ood (ood: the test suites, once per final model)")
-    q.add_argument("--episodes", type=int, default=5, help="episodes per task")
-    q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
-    q.set_defaults(func=cmd_probe)
-
-    q = sub.add_parser("swap", help="does the place follow the words? rollouts told, once "
-                       "the object is held, the trained instruction for their receptacle")
-    q.add_argument("--ckpt", required=True, help="a checkpoint.pt written by train")
-    q.add_argument("--suites", default="val", help="comma list of one-object suites, or val / ood")
-    q.add_argument("--episodes", type=int, default=10, help="episodes per task")
-    q.add_argument("--after", type=int, default=10, help="swap once the fingers have been closed "
-                   "this many steps (so the grasp has settled)")
-    q.add_argument("--exec-steps", type=int, default=None, help="actions run per chunk")
-    q.add_argument("--out", default=None, help="write the outcome counts as JSON")
-    q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
-    q.set_defaults(func=cmd_swap)
-
-    q = sub.add_parser("pictures", help="README's figures as SVG: every scene from both cameras, "
-                       "a demo's timeline, the ablation's bars, rollouts of a checkpoint")
-    q.add_argument("--out", default="assets", help="folder of the .svg files")
-    q.add_argument("--demos", default="data/demos", help="demos for the timeline and the eps fit")
-    q.add_argument("--show", type=int, default=0, help="demo index of the timeline")
-    q.add_argument("--image-size", type=int, default=128, help="px of the scene renders")
-    q.add_argument("--ablation", default=None, help="an ablation.json to draw as bars")
-    q.add_argument("--ckpt", default=None, help="a checkpoint whose rollouts make the filmstrip")
-    q.add_argument("--ind-task", default="spatial/0", help="In-D task of the filmstrip")
-    q.add_argument("--ood-task", default="goal_val/0", help="out-of-distribution task of the "
-                   "filmstrip (a validation task: the test suites are for final figures only)")
-    q.add_argument("--tries", type=int, default=10, help="In-D episodes tried for a success")
-    q.add_argument("--device", default="cpu", help="cpu, cuda, ...")
-    q.set_defaults(func=cmd_pictures)
-
-    q = sub.add_parser("bench", help="ms per action chunk and training samples/s")
-    q.add_argument("--tiny", action="store_true", help="the tiny model")
-    q.add_argument("--batch-size", type=int, default=32, help="training batch")
-    q.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
-    q.add_argument("--compare", action="store_true", help="alternate with the plain PyTorch step")
-    q.add_argument("--repeats", type=int, default=1, help="runs of each, alternated")
-    q.add_argument("--profile", action="store_true", help="also time each part of a step")
-    q.add_argument("--ckpt", default=None, help="also profile an evaluation of this checkpoint")
-    q.add_argument("--suites", default="goal,goal_ood", help="suites of that evaluation")
-    q.add_argument("--episodes", type=int, default=5, help="episodes per task of that evaluation")
-    q.set_defaults(func=cmd_bench)
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run(args.func, args)
 
 
 if __name__ == "__main__":
-    signal.signal(signal.SIGTERM, signal.default_int_handler)   # a kill stops as Ctrl-C does
     sys.exit(main())

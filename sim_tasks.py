@@ -916,8 +916,13 @@ def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int =
 
 
 def eval_episode_seeds(task: Task, episodes: int, seed: int = 0) -> list[int]:
-    """Episode seeds of one task under evaluation seed `seed`; never a demo seed (< 10^7)."""
-    return [10_000_000 + 100_000 * seed + 1000 * task.index + i for i in range(episodes)]
+    """Episode seeds of one task under evaluation seed `seed`; never a demo seed (< 10^7). The
+    suite is in the seed, so spatial/0, spatial_val/0 and spatial_ood/0 draw other episodes."""
+    if episodes > 1000 or not 0 <= seed <= 9:
+        raise ValueError(f"{episodes} episodes per task, evaluation seed {seed}: at most 1000 "
+                         f"episodes, seeds 0..9")
+    first = 10_000_000 + 1_000_000 * seed + 1000 * (100 * SUITES.index(task.suite) + task.index)
+    return [first + i for i in range(episodes)]
 
 
 def chance_level(suite: str) -> float:

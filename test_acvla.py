@@ -16,8 +16,6 @@ import threading
 import time
 import types
 import warnings
-import xml.etree.ElementTree as ET
-from dataclasses import replace
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
@@ -28,8 +26,10 @@ import torch
 import acvla
 import piper
 import sim_tasks
-from acvla import (PAD_ID, UNK_ID, PolicyConfig, Tokenizer, VLAPolicy, attend, bench_model,
-                   random_model_batch, sample_tau)
+from acvla import PAD_ID, UNK_ID, PolicyConfig, Tokenizer, VLAPolicy, attend, sample_tau
+from experiments import align_score
+from experiments.align_score import boundary_errors
+from experiments.bench import random_model_batch
 
 
 def _noise(cfg, B: int, seed: int) -> torch.Tensor:
@@ -89,6 +89,14 @@ def test_sim_same_seed_same_episode():
     assert np.array_equal(a["actions"], b["actions"])
     c = sim_tasks.run_expert(sim_tasks.TaskEnv("spatial/1", 32), seed=4)
     assert not np.array_equal(a["third"][0], c["third"][0])
+
+
+def test_sim_episode_seeds_differ_per_suite_and_seed():
+    seeds = [s for t in sim_tasks.all_tasks() for e in (0, 1)
+             for s in sim_tasks.eval_episode_seeds(t, 20, e)]
+    assert len(set(seeds)) == len(seeds) and min(seeds) >= 10_000_000   # never a demo seed
+    first = {t.id: sim_tasks.eval_episode_seeds(t, 1)[0] for t in sim_tasks.all_tasks()}
+    assert len({first["spatial/0"], first["spatial_val/0"], first["spatial_ood/0"]}) == 3
 
 
 @pytest.mark.parametrize("suite", sim_tasks.SUITES)
@@ -501,7 +509,7 @@ def test_data_expert_demos_boundaries_within_two_steps():
     assert 2e-4 < fit.eps < 5e-3 and fit.separation > 0.7, fit
     for d, al in zip(demos, als):
         assert al.ok, al.reason
-        err = acvla.boundary_errors(al.segments, d["subtask"])
+        err = boundary_errors(al.segments, d["subtask"])
         assert err is not None and err.max() <= 2, err
         holding = al.phase == acvla.PHASE_PLACE
         assert holding.sum() >= 0.9 * (d["phase"] == 2).sum()    # masked ~ ground-truth transport
@@ -509,7 +517,7 @@ def test_data_expert_demos_boundaries_within_two_steps():
     # the measured finger opening gives the same cuts within +-2 steps
     als_o, _ = acvla.align_demos(demos, subs, acvla.AlignConfig(gripper="opening"))
     for d, al in zip(demos, als_o):
-        err = acvla.boundary_errors(al.segments, d["subtask"])
+        err = boundary_errors(al.segments, d["subtask"])
         assert al.ok and err.max() <= 2, (al.reason, err)
 
 
@@ -752,7 +760,7 @@ def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
         demos.append(demo)
         als.append(acvla.align_demo(demo, acvla.RuleDecomposer().decompose(instr), 1e-3,
                                     acvla.AlignConfig(eps=1e-3)))
-    ds = acvla.build_dataset(demos, als, horizon=8, recombine=True)
+    ds = acvla.build_dataset(demos, als, horizon=8, recombine="suite")
     names = {(ds.instructions[i], k): [ds.instructions[a] for a in alts]
              for (i, k), alts in ds.recombined.items()}
     assert names == {  # during the pick any target, during the place any object (same suite)
@@ -772,10 +780,6 @@ def test_data_recombined_instructions_swap_only_the_other_subtasks_phrase():
     assert torch.equal(acvla.recombine(ds, rows, instr, 0.0, g), instr)
     plain = acvla.build_dataset(demos, als, horizon=8)                    # off: as before
     assert len(plain.instructions) == 9 and not plain.recombined          # 3 full + 6 sub
-    older = acvla.asdict(acvla.TrainConfig())                  # a run from before the flag
-    del older["recombine"]
-    assert acvla.recipe(older) == acvla.recipe(acvla.TrainConfig(recombine=0.0))  # not reused
-    assert acvla.recipe(older) != acvla.recipe(acvla.TrainConfig())              # as a new one
     np.testing.assert_array_equal(plain.samples[:, [0, 1, 3, 4]], ds.samples[:, [0, 1, 3, 4]])
 
 
@@ -799,14 +803,42 @@ def test_data_rephrased_instructions_keep_both_phrases_and_touch_full_demos_only
     assert ((out != ids) == ~is_sub).all()                        # every full-demo sample, no other
     assert set(out[~is_sub].tolist()) == set(alts[0].tolist())
     assert torch.equal(acvla.rephrase(ids, is_sub, alts, 0.0, g), ids)
-    older = acvla.asdict(acvla.TrainConfig())                     # a run from before the flag
-    del older["rephrase"]
-    assert acvla.recipe(older) == acvla.recipe(acvla.TrainConfig(rephrase=0.0))
 
 
-def test_recipe_ignores_the_mask_share_when_nothing_is_masked():
-    off = acvla.recipe(acvla.TrainConfig(mask=False))
-    assert acvla.recipe(acvla.TrainConfig(mask=False, mask_prob=0.5)) == off  # raw's runs reused
+def _benchmark_training_alignments():
+    """The benchmark's training tasks as demos (meta only) with their ground-truth sub-tasks
+    aligned: all that recombinations() reads."""
+    demos, als = [], []
+    for task in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES):
+        subs = acvla.RuleDecomposer().decompose(task.instruction)
+        segs = [acvla.Segment(s, 10 * k, 10 * k + 10, acvla.subtask_kind(s))
+                for k, s in enumerate(subs)]
+        demos.append({"meta": {"instruction": task.instruction, "suite": task.suite}})
+        als.append(acvla.Alignment(subs, np.zeros(0, bool), np.zeros(0), np.zeros(0), [], segs,
+                                   np.zeros(0, np.int8)))
+    return demos, als
+
+
+def test_data_recombination_of_train_pairs_never_says_a_scored_instruction():
+    scored = {t.instruction for t in sim_tasks.all_tasks(sim_tasks.VAL_SUITES +
+                                                         sim_tasks.OOD_SUITES)}
+    scored |= {sim_tasks._pick_place(scene, 0, scene, o, r, sim_tasks.STYLE[scene]).instruction
+               for scene, pairs in sim_tasks.HELD_OUT.items() for o, r in pairs}
+    trained = {t.instruction for t in sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES)}
+
+    def said(rule):
+        alts = acvla.recombinations(*_benchmark_training_alignments(), pairs=rule)
+        return {s for per_k in alts.values() for strings in per_k.values() for s in strings}
+
+    assert said("suite") & scored                 # the suite's phrases: test strings said
+    assert said("train") and said("train") <= trained   # only what some demo is told
+    assert not said("train") & scored
+
+
+def test_no_mask_is_the_mask_probability_zero():
+    parse = acvla.build_parser().parse_args
+    assert parse(["train", "--no-mask"]).mask_prob == 0.0
+    assert parse(["train", "--mask-prob", "1"]).mask_prob == 1.0
     assert acvla.recipe(acvla.TrainConfig(mask_prob=0.5)) != acvla.recipe(acvla.TrainConfig())
 
 
@@ -947,8 +979,9 @@ def test_data_cli_decompose_and_align(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "eps = " in text and "two-means" in text
     assert "aligned 3 / 4 demos; left out 1" in text and "do not match" in text
-    assert "within +-2 steps: 5 / 5 = 100.0%" in text           # 1 + 3 + 1 boundaries
     assert "gripper " in text and "|" in text                         # the timeline is drawn
+    assert align_score.main(["--demos", str(tmp_path / "demos")]) == 0
+    assert "within +-2 steps: 5 / 5 = 100.0%" in capsys.readouterr().out  # 1 + 3 + 1 boundaries
     assert acvla.main(["align", "--demos", str(tmp_path / "none")]) == 2
     assert "no index.json" in capsys.readouterr().err
 
@@ -1235,16 +1268,6 @@ def test_model_flow_overfit_recovers_chunks(_model_one_thread):
     assert torch.equal(dist.argmin(1), torch.arange(4)), "a sample landed on another's chunk"
 
 
-def test_model_bench_runs():
-    for plain in (False, True):
-        r = bench_model(PolicyConfig.tiny(), batch=4, iters=2, plain=plain)
-        assert set(r) == {"params", "ms_per_chunk", "train_samples_per_s"}
-        assert r["params"] > 0 and r["ms_per_chunk"] > 0 and r["train_samples_per_s"] > 0
-    p = acvla.profile_train_step(PolicyConfig.tiny(image_size=32), batch=4, iters=1)
-    assert {"third CNN", "trunk", "DiT head", "backward", "optimiser", "EMA"} <= set(p)
-    assert 0 < p["third CNN"] < p["forward (all)"]
-
-
 # ==============================================================================================
 # acvla training, checkpoints, evaluation, CLI, DDP
 # ==============================================================================================
@@ -1362,7 +1385,7 @@ def test_train_config_validation():
     with pytest.raises(ValueError, match="exec-steps"):
         acvla.TrainConfig(exec_steps=9, horizon=8)
     with pytest.raises(ValueError, match="mask-prob"):
-        acvla.TrainConfig(mask_prob=0.0)
+        acvla.TrainConfig(mask_prob=1.5)
     with pytest.raises(ValueError, match="proprio"):
         acvla.TrainConfig(proprio="joints")
 
@@ -1406,15 +1429,6 @@ def test_wrist_mask_is_drawn_for_place_samples_only():
     assert torch.equal(half, acvla.wrist_mask(place, 0.5, g()))       # seeded
 
 
-def test_random_shift_moves_whole_images():
-    img = torch.zeros(3, 8, 8, 3, dtype=torch.uint8)
-    img[:, 3:5, 3:5] = 255                                                # a 2x2 bright square
-    out = acvla.random_shift(img, 2, torch.Generator().manual_seed(1))
-    assert out.shape == img.shape and out.dtype == torch.uint8
-    assert all((o == 255).sum() == 2 * 2 * 3 for o in out)              # moved, never cut or blurred
-    assert not all(torch.equal(o, img[0]) for o in out)
-
-
 def test_lr_schedule_warms_up_then_decays():
     cfg = acvla.TrainConfig(steps=1000, warmup=100, lr=1e-3)
     lrs = [acvla.lr_at(s, cfg.lr, cfg.warmup, cfg.steps) for s in range(1000)]
@@ -1432,8 +1446,8 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path, monkeypatch, capsys):
     assert "| Model | Spatial | Goal | Object | Long | Spatial-Val | Goal-Val | Spatial-OOD |" in stdout
     assert "ETA" in stdout and (out / "eval.json").exists() and "loss by step: 2: " in stdout
     assert acvla.main(["eval", "--ckpt", str(out / "checkpoint.pt"), "--suites", "goal_ood",
-                       "--episodes", "1", "--views", "no_wrist"]) == 0
-    assert (out / "eval_no_wrist.json").exists()
+                       "--episodes", "1"]) == 0
+    assert json.loads((out / "eval.json").read_text())["suites"].keys() == {"goal_ood"}
     # the same checkpoint drives the simulated PIPER through piper.py's control loop
     r = subprocess.run([sys.executable, "piper.py", "run", "--sim", "--ckpt", str(out / "checkpoint.pt"),
                         "--instruction", "put the red cube in the bowl", "--steps", "3"],
@@ -1442,7 +1456,8 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path, monkeypatch, capsys):
 
 
 def _readme_commands() -> list[list[str]]:
-    """Every `python X.py ...` / `torchrun ... X.py ...` line of README's code blocks, as argv."""
+    """Every `python X.py ...`, `python -m experiments.X ...` and `torchrun ... X.py ...` line of
+    README's code blocks, as argv (a module's argv starts with its name)."""
     import shlex
     out = []
     text = (Path(__file__).parent / "README.md").read_text().replace("\\\n", " ")
@@ -1453,16 +1468,28 @@ def _readme_commands() -> list[list[str]]:
         for part in line.split("&&"):
             words = shlex.split(part.strip())
             py = [i for i, w in enumerate(words) if w.endswith(".py")]
-            if words and words[0] in ("python", "torchrun") and py:
+            if words[:2] == ["python", "-m"] and words[2].startswith("experiments."):
+                out.append(words[2:])
+            elif words and words[0] in ("python", "torchrun") and py:
                 out.append(words[py[0]:])
     return out
 
 
+def _parsers() -> dict:
+    """Every command line of the project -> its argparse builder."""
+    import importlib
+    names = ("ablate", "views", "probe", "swap", "align_score", "pictures", "bench", "table2",
+             "paired")
+    return {"acvla.py": acvla.build_parser, "sim_tasks.py": sim_tasks.build_parser,
+            "piper.py": piper.build_parser,
+            **{f"experiments.{n}": importlib.import_module(f"experiments.{n}").build_parser
+               for n in names}}
+
+
 def test_cli_every_readme_command_parses():
-    parsers = {"acvla.py": acvla.build_parser, "sim_tasks.py": sim_tasks.build_parser,
-               "piper.py": piper.build_parser}
+    parsers = _parsers()
     commands = [c for c in _readme_commands() if c[0] in parsers]
-    assert {c[0] for c in commands} == set(parsers) and len(commands) >= 20
+    assert {c[0] for c in commands} == set(parsers) and len(commands) >= 25
     for words in commands:
         try:
             parsers[words[0]]().parse_args(words[1:])
@@ -1473,14 +1500,15 @@ def test_cli_every_readme_command_parses():
 def test_cli_every_flag_has_help():
     import argparse
     n = 0
-    for make in (acvla.build_parser, sim_tasks.build_parser, piper.build_parser):
-        sub = next(a for a in make()._actions if isinstance(a, argparse._SubParsersAction))
-        for name, parser in sub.choices.items():
+    for name, make in _parsers().items():
+        parser = make()
+        sub = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        for cmd, p in (sub[0].choices.items() if sub else [(name, parser)]):
             n += 1
-            for action in parser._actions:
+            for action in p._actions:
                 if action.dest != "help":
-                    assert action.help and action.help.strip(), f"{name} {action.option_strings}"
-    assert n >= 12                                            # every subcommand was looked at
+                    assert action.help and action.help.strip(), f"{cmd} {action.option_strings}"
+    assert n >= 16                                            # every command was looked at
 
 
 def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, capsys):
@@ -1492,7 +1520,7 @@ def test_cli_bad_input_gets_one_line_before_any_work(_train_demos, tmp_path, cap
            (["eval", "--ckpt", ckpt, "--device", "nonsense"], "--device nonsense"),
            (["train", "--steps", "0"], "--steps 0"), (["train", "--sub-ratio", "2"], "--sub-ratio"),
            (["train", "--recombine", "-1"], "--recombine -1"),
-           (["train", "--rephrase", "2"], "--rephrase 2"), (["ablate", "--jobs", "0"], "--jobs 0"),
+           (["train", "--rephrase", "2"], "--rephrase 2"),
            (["train", "--image-size", "128"], "--image-size 128"),
            (["train", "--tiny", "--demos", str(_train_demos), "--out", str(tmp_path / "x")],
             "demos per task"),
@@ -1532,53 +1560,6 @@ def test_cli_ctrl_c_or_kill_in_training_saves_and_says_how_to_resume(_train_demo
     assert step >= 5 and f"interrupted at step {step}" in stdout
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads children from /proc")
-@pytest.mark.parametrize("how", ["interrupt", "a worker killed"])
-def test_ablate_jobs_stopped_leaves_no_worker_running(_train_demos, tmp_path, how):
-    """`ablate --jobs 2` told to stop (an interrupt to it alone) or losing a worker (kill -9,
-    as the out-of-memory killer does): the other workers save their step and end, the parent
-    exits with one line, nothing hangs."""
-    args = ["ablate", "--tiny", "--demos", str(_train_demos), "--steps", "100000", "--rows",
-            "raw,raw+sub", "--jobs", "2", "--root", str(tmp_path), "--results", str(tmp_path)]
-    code = (f"import acvla, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-            f"acvla.TINY.update(demos_per_task=1, log_every=5); sys.exit(acvla.main({args!r}))")
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    deadline, started = time.time() + 120, set()
-    while time.time() < deadline and len(started) < 2:
-        line = p.stdout.readline()                    # "[raw seed 0] step 5/100000 ..."
-        if not line:
-            break
-        if " step " in line:
-            started.add(line.split("]")[0])
-    children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
-    workers = [c for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
-
-    def running(pid):
-        stat = Path(f"/proc/{pid}/stat")
-        return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    try:
-        if how == "interrupt":
-            p.send_signal(signal.SIGINT)              # to the parent alone, as `kill -INT PID`
-        else:
-            os.kill(workers[0], signal.SIGKILL)
-        stdout, stderr = p.communicate(timeout=60)
-        assert len(started) == 2 and len(workers) == 2 and "Traceback" not in stderr, stderr[-2000:]
-        want = (130, "interrupted") if how == "interrupt" else (1, "error: a worker process died")
-        assert p.returncode == want[0] and stderr.strip().splitlines()[-1].startswith(want[1])
-        while time.time() < deadline and any(map(running, children)):
-            time.sleep(0.1)
-        assert not any(map(running, children))
-    finally:                                          # a failure leaves nothing training
-        for pid in [p.pid, *children]:
-            if running(pid):
-                os.kill(pid, signal.SIGKILL)
-    saved = [(tmp_path / row / "seed0" / "checkpoint.pt").exists() for row in ("raw", "raw+sub")]
-    assert sum(saved) == (2 if how == "interrupt" else 1)     # the killed one had not saved yet
-    for row in [r for r, ok in zip(("raw", "raw+sub"), saved) if ok]:
-        assert acvla.load_checkpoint(tmp_path / row / "seed0" / "checkpoint.pt")["step"] >= 5
-
-
 def test_ddp_two_cpu_processes(_train_demos, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -1591,104 +1572,6 @@ def test_ddp_two_cpu_processes(_train_demos, tmp_path):
     assert "x 2:" in r.stdout                               # both processes took part
     ck = acvla.load_checkpoint(out / "checkpoint.pt")
     assert ck["step"] == 3 and all(torch.isfinite(v).all() for v in ck["model"].values())
-
-
-def test_interval95_wilson_and_student_t():
-    lo, hi = acvla.interval95([0.5], episodes=100)           # Wilson, the textbook case
-    assert abs(lo - 0.4038) < 1e-3 and abs(hi - 0.5962) < 1e-3
-    lo, hi = acvla.interval95([0.0], episodes=10)             # no success is not certainty
-    assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
-    lo, hi = acvla.interval95([0.4, 0.5, 0.6], episodes=10)   # over seeds: t(2) = 4.30
-    assert abs(lo - 0.2517) < 1e-3 and abs(hi - 0.7483) < 1e-3
-    for per_seed in ([0.5], [0.4, 0.5], [0.4, 0.5, 0.6]):      # plain floats: they go to JSON
-        assert all(type(x) is float for x in acvla.interval95(per_seed, episodes=10))
-
-
-def test_ablate_results_name_only_the_seeds_finished(tmp_path, monkeypatch):
-    """An ablation stopped after seed 0's rows: its files say seed 0, not the seeds asked for."""
-    import sim_tasks
-    done = {"episodes_per_seed": 1, "suites": {s: {"success": 0.5} for s in sim_tasks.SUITES}}
-
-    def trained_and_evaluated(cfg, *args, **kw):
-        if cfg.seed == 1:
-            raise KeyboardInterrupt                        # Ctrl-C during seed 1's training
-        return done
-    monkeypatch.setattr(acvla, "trained_and_evaluated", trained_and_evaluated)
-    with pytest.raises(KeyboardInterrupt):
-        acvla.ablate(acvla.TrainConfig(), rows=("raw", "raw+sub"), seeds=(0, 1), view_rows=(),
-                     probe_episodes=0, root=tmp_path / "runs", results=tmp_path, log=print)
-    assert json.loads((tmp_path / "ablation.json").read_text())["seeds"] == [0]
-    assert "seeds 0;" in (tmp_path / "ablation.md").read_text()
-
-
-def test_ablation_claims_read_the_numbers():
-    def row(ind, ood, ci):
-        return {"in_d": {"mean": ind, "ci95": (ind - .05, ind + .05)}, "ood": {"mean": ood, "ci95": ci}}
-    rows = {"raw": row(0.9, 0.3, (0.2, 0.4)), "sub": row(0.5, 0.5, (0.4, 0.6)),
-            "raw+sub": row(0.9, 0.45, (0.35, 0.55)), "raw+mask": row(0.88, 0.25, (0.15, 0.35)),
-            "raw+sub+mask": row(0.89, 0.6, (0.5, 0.7))}
-    claims = {c: ok for c, ok, _ in acvla.ablation_claims(rows)}
-    assert claims["raw+sub+mask beats raw on OOD by >= 20 points"]
-    assert claims["raw+sub+mask loses at most 3 In-D points to raw"]
-    assert claims["their OOD 95% intervals are apart"]
-    assert not claims["OOD: raw < raw+mask"]                   # 0.25 < 0.3: reported as failing
-    assert claims["OOD: raw < raw+sub"] and claims["OOD: raw+sub < raw+sub+mask"]
-    assert claims["sub-only collapses In-D (>= 10 points below raw)"]
-    rows["raw+sub+mask"]["ood"]["ci95"] = (0.35, 0.7)          # overlapping intervals
-    assert not {c: ok for c, ok, _ in acvla.ablation_claims(rows)}["their OOD 95% intervals are apart"]
-
-
-def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_path, monkeypatch,
-                                                             capfd):
-    import sim_tasks
-    monkeypatch.setattr(sim_tasks.Task, "max_steps", property(lambda task: 6))  # short episodes
-    base = _train_cfg(_train_demos, tmp_path / "unused")
-    logs = []
-    kw = dict(rows=("raw", "raw+sub+mask"), seeds=(0,), episodes=1, view_rows=("raw",),
-              probe_episodes=1, root=tmp_path / "runs", results=tmp_path / "results")
-    summary = acvla.ablate(base, log=logs.append, **kw)
-    assert set(summary["rows"]) == {"raw", "raw+sub+mask"}
-    assert set(summary["views"]["raw"]) == {"both", "no_third", "no_wrist"}
-    assert set(summary["probe"]) == {"raw", "raw+sub+mask"}
-    assert set(summary["probe"]["raw"]) == {*acvla.PROBE_GROUPS, "chunks"}
-    md = (tmp_path / "results" / "ablation_tiny.md").read_text()
-    assert "| raw+sub+mask | x | x | x |" in md and "Table 3" in md
-    assert "| Spatial-Val | Goal-Val | Val |" in md     # the validation split, suite by suite
-    # every picture is a valid SVG: the Table 2 bars beside the JSON, then `pictures`
-    bars = ET.parse(tmp_path / "results" / "ablation_tiny.svg").getroot()
-    assert bars.tag.endswith("svg") and len(bars.findall(".//{*}rect")) >= 1 + 4 + 2 * 4
-    assert acvla.main(["pictures", "--out", str(tmp_path / "assets"), "--demos", str(_train_demos),
-                       "--image-size", "32", "--ablation", str(tmp_path / "results" / "ablation_tiny.json"),
-                       "--ckpt", str(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt"),
-                       "--tries", "1"]) == 0
-    frames = {n: len(ET.parse(tmp_path / "assets" / f"{n}.svg").getroot().findall(".//{*}image"))
-              for n in ("scenes", "timeline", "ablation", "filmstrip")}
-    assert frames == {"scenes": 2 * len(sim_tasks.SUITES), "timeline": 0, "ablation": 0,
-                      "filmstrip": 2 * 2 * 8}
-    ck = acvla.load_checkpoint(tmp_path / "runs" / "raw+sub+mask" / "seed0" / "checkpoint.pt")
-    assert ck["train_config"]["sub_ratio"] == 0.5 and ck["train_config"]["mask"]
-    logs.clear()                           # second call, rows in 2 processes: nothing is redone
-    capfd.readouterr()
-    again = acvla.ablate(base, log=logs.append, jobs=2, **{**kw, "probe_episodes": 0})
-    workers = capfd.readouterr().out
-    assert workers.count("reusing eval.json") == 2 and "training" not in workers
-    assert not any(str(l).startswith("training") for l in logs)
-    assert json.loads(json.dumps(again["rows"])) == json.loads(json.dumps(summary["rows"]))
-    logs.clear()                         # another re-planning interval: re-evaluated, not retrained
-    acvla.ablate(replace(base, exec_steps=1), log=logs.append, **{**kw, "rows": ("raw",),
-                                                                  "view_rows": (), "probe_episodes": 0})
-    assert not any(str(l).startswith("training") for l in logs)
-    assert any(str(l).startswith("evaluating") for l in logs)
-    stored = json.loads((tmp_path / "runs" / "raw" / "seed0" / "eval.json").read_text())
-    assert stored["exec_steps"] == 1
-    # the probe's per-token weights: a masked wrist gets exactly nothing, the rest sums to 1
-    ck = acvla.load_checkpoint(tmp_path / "runs" / "raw" / "seed0" / "checkpoint.pt")
-    probe = acvla.AttentionProbe(ck, mask_at_inference=True)
-    obs = sim_tasks.TaskEnv("goal/0", probe.image_size).reset(0)
-    obs["gripper"] = np.float32(0.04)                        # fingers closed: the place phase
-    probe.predict_chunks([obs], ["put the red cube in the bowl"], _noise(probe.cfg, 1, 0))
-    rec = probe.log[0]
-    assert rec["wrist"] == 0.0 and rec["third"] > 0 and rec["text"] > 0
 
 
 class _ClosingPolicy:
@@ -1738,17 +1621,6 @@ def test_paraphrase_is_libero_other_phrasing_in_trained_words_and_evaluate_tells
     res = sim_tasks.evaluate(policy, ("object",), episodes=1, paraphrased=True, log=lambda *_: None)
     assert res["paraphrased"] and {w for w, _ in policy.told} == \
         {sim_tasks.paraphrase(sim_tasks.TASKS["object"][-1])}   # told the last task's paraphrase
-
-
-def test_trained_place_instruction_same_scene_same_receptacle():
-    train = sim_tasks.all_tasks(sim_tasks.TRAIN_SUITES)
-    for task in sim_tasks.all_tasks(sim_tasks.OOD_SUITES):
-        trained = next(t for t in train if t.instruction == acvla.trained_place_instruction(task))
-        assert trained.scene == task.scene and trained.steps[0][1] == task.steps[0][1]
-    assert acvla.trained_place_instruction(sim_tasks.TASKS["goal_ood"][0]) == \
-        "put the yellow cube in the basket"
-    with pytest.raises(ValueError, match="one pick-and-place"):
-        acvla.trained_place_instruction(sim_tasks.TASKS["long"][0])
 
 
 # ==============================================================================================
