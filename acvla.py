@@ -2352,9 +2352,10 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
     """A local LeRobot v3 dataset -> demo dicts for decompose_demos / align_demos, without images
     (the aligner reads poses, the gripper and the instruction). Reads meta/info.json,
     meta/tasks.parquet (task strings and their task_index) and data/*/*.parquet (a row per frame:
-    episode_index, frame_index, task_index, state and action vectors). ee_pose = state[:, xyz]
-    with zero rpy; the `gripper` column (action:N or state:N) becomes both actions[:, 6] (for
-    --gripper command: > 0 closed, LIBERO's sign) and the opening (--gripper opening)."""
+    episode_index, frame_index, task_index, timestamp, state and action vectors). ee_pose =
+    state[:, xyz] with zero rpy; the `gripper` column (action:N or state:N) becomes both
+    actions[:, 6] (for --gripper command: > 0 closed, LIBERO's sign) and the opening (--gripper
+    opening); 'timestamp' (T,) float32 is the column's, or frame_index / fps without one."""
     try:
         import pyarrow.parquet as pq
     except ImportError:
@@ -2372,8 +2373,9 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
           f"with --lerobot-state")
     files = sorted((root / "data").glob("*/*.parquet"))
     check(bool(files), where, "no data/*/*.parquet files")
+    stamp = [c for c in ["timestamp"] if c in info["features"]]        # LeRobot always has it
     rows = [r for f in files for r in pq.read_table(f, columns=[
-        "episode_index", "frame_index", "task_index", state_key, "action"]).to_pylist()]
+        "episode_index", "frame_index", "task_index", state_key, "action", *stamp]).to_pylist()]
     tasks = {r["task_index"]: next(v for v in r.values() if isinstance(v, str))
              for r in pq.read_table(root / "meta" / "tasks.parquet").to_pylist()}
     episodes: dict[int, list[dict]] = {}
@@ -2387,15 +2389,89 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
         actions = np.zeros((len(ep), 7))
         actions[:, 6] = g
         demos.append({"ee_pose": np.c_[state[:, list(xyz)], np.zeros((len(ep), 3))],
-                      "gripper": g, "actions": actions,
+                      "gripper": g, "actions": actions, "timestamp": np.asarray(
+                          [r.get("timestamp", r["frame_index"] / info.get("fps", 1)) for r in ep],
+                          np.float32),
                       "meta": {"instruction": tasks[ep[0]["task_index"]], "episode_index": e}})
     return demos
 
 
+def lerobot_subtask_rows(segments: list[Segment], timestamps: np.ndarray) -> list[dict]:
+    """An episode's segments -> its LeRobot `language_persistent` rows, one per sub-task, stamped
+    with its first frame's timestamp: LeRobot's active_at(t, style='subtask') picks the row with
+    the latest timestamp <= t, which is the segment holding frame t."""
+    return [{"role": "assistant", "content": s.instruction, "style": "subtask",
+             "timestamp": float(timestamps[s.start]), "camera": None, "tool_calls": None}
+            for s in segments]
+
+
+def with_subtask_column(table, rows: dict[int, list[dict]]):
+    """A data file's table -> the same rows, in order, with `language_persistent`: each frame
+    holds its episode's whole list (LeRobot's layout, sorted as its writer sorts); rows of other
+    styles already there are kept, 'subtask' rows replaced by rows[episode] (none if absent)."""
+    import pyarrow as pa
+    name, had = "language_persistent", "language_persistent" in table.column_names
+    row = pa.struct([pa.field("role", pa.string(), False), ("content", pa.string()),
+                     ("style", pa.string()), pa.field("timestamp", pa.float32(), False),
+                     ("camera", pa.string()), ("tool_calls", pa.list_(pa.string()))])
+    episodes, first, of_frame = np.unique(table["episode_index"].to_numpy(), return_index=True,
+                                          return_inverse=True)           # (E,), (E,), (N,)
+    old = table[name].take(first).to_pylist() if had else [None] * len(episodes)
+    lists = [sorted([r for r in o or [] if r["style"] != "subtask"] + rows.get(int(e), []),
+                    key=lambda r: (r["timestamp"], r["style"] or "", r["role"] or ""))
+             for e, o in zip(episodes, old)]
+    column = pa.array(lists, table.schema.field(name).type if had else pa.list_(row))
+    if had:                                              # in its place, its type kept
+        return table.set_column(table.column_names.index(name), name, column.take(of_frame))
+    return table.append_column(name, column.take(of_frame))
+
+
+def write_lerobot_subtasks(folder: str | Path, out: str | Path, rows: dict[int, list[dict]]):
+    """Copy a LeRobot v3 folder to the new folder out with `language_persistent` from rows: each
+    data file rewritten (same rows, order, row groups, plus that column), meta/info.json
+    declaring it, videos/ and images/ hard-linked (copied across disks), the rest copied. Built
+    in .out.partial beside out, renamed at the end: out is whole or absent; the source only read."""
+    import shutil
+    import pyarrow.parquet as pq
+    src, out = Path(folder), Path(out)
+    check(not out.exists(), f"--write {out}", "already exists; remove it or name a new folder")
+    check(src.resolve() not in out.resolve().parents, f"--write {out}", "is inside --lerobot")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)                # what a killed run left behind
+    data = set(src.glob("data/*/*.parquet"))
+    link = os.stat(src).st_dev == os.stat(out.parent).st_dev   # hard links need one disk
+
+    def link_or_copy(a: str, b: str) -> None:             # media are big and never rewritten
+        media = link and Path(a).relative_to(src).parts[0] in ("videos", "images")
+        (os.link if media else shutil.copy2)(a, b)
+    try:
+        shutil.copytree(src, tmp, copy_function=link_or_copy,
+                        ignore=lambda d, names: [n for n in names if Path(d, n) in data])
+        for f in sorted(data):
+            pf = pq.ParquetFile(f)
+            table = with_subtask_column(pf.read(), rows)
+            sizes = [pf.metadata.row_group(g).num_rows for g in range(pf.num_row_groups)]
+            with pq.ParquetWriter(tmp / f.relative_to(src), table.schema) as writer:
+                for start, n in zip(np.cumsum([0] + sizes[:-1]), sizes):
+                    writer.write_table(table.slice(start, n))
+        info = json.loads((src / "meta" / "info.json").read_text())
+        info["features"]["language_persistent"] = {"dtype": "language", "shape": [1], "names": None}
+        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+        os.rename(tmp, out)
+    except BaseException:                                 # Ctrl-C, a full disk, a bad file
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def cmd_align(args) -> int:
+    t0 = time.time()
     cfg = config_from_args(AlignConfig, args)
     source = args.lerobot or args.demos
     check(bool(source), "align", "give --demos DIR or --lerobot DIR")
+    check(not args.write or bool(args.lerobot), f"--write {args.write}", "needs --lerobot DIR")
+    check(not args.write or not Path(args.write).exists(), f"--write {args.write}",
+          "already exists; remove it or name a new folder")
     demos = (load_lerobot(args.lerobot, args.lerobot_state, parse_ints(args.lerobot_xyz,
              "--lerobot-xyz"), args.lerobot_gripper) if args.lerobot else
              sim_tasks.load_demo_dir(args.demos))
@@ -2405,6 +2481,18 @@ def cmd_align(args) -> int:
     print(f"{len(demos)} demos from {source}; H = {cfg.disp_horizon}, gripper = "
           f"{cfg.gripper}, debounce {cfg.min_run} steps")
     print_alignment_report(demos, subtasks, alignments, fit, args.show)
+    if not args.write:
+        return 0
+    rows = {}
+    for d, al in zip(demos, alignments):
+        rows[d["meta"]["episode_index"]] = lerobot_subtask_rows(al.segments, d["timestamp"])
+        print(f"episode {d['meta']['episode_index']}: {len(al.segments)} sub-tasks from frames "
+              f"{', '.join(str(s.start) for s in al.segments)}" if al.ok else f"episode "
+              f"{d['meta']['episode_index']}: left empty ({al.reason})")
+    write_lerobot_subtasks(args.lerobot, args.write, rows)
+    n_ok = sum(al.ok for al in alignments)
+    print(f"wrote {args.write}: {n_ok} episodes labelled, {len(demos) - n_ok} left empty, "
+          f"{sum(len(d['actions']) for d in demos)} frames, {time.time() - t0:.1f} s")
     return 0
 
 
@@ -2477,6 +2565,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "or state:N (a command: > 0 closed; an opening: --gripper opening)")
     add_config_flags(q, AlignConfig)
     q.add_argument("--show", type=int, default=None, help="demo index for the timeline")
+    q.add_argument("--write", default=None, metavar="OUT", help="with --lerobot: write a copy to "
+                   "the new folder OUT, each frame's sub-task in language_persistent (LeRobot "
+                   "0.6+; its subtask rows replaced, other styles kept; an episode not aligned "
+                   "gets none); videos/, images/ hard-linked, the rest copied")
     llm_flags(q)
     q.set_defaults(func=cmd_align)
 

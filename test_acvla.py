@@ -929,42 +929,200 @@ def test_readme_use_it_on_your_data_runs(capsys):
     assert "'actions': (32, 8, 7)" in out
 
 
-def _write_lerobot_v3(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
-    """A LeRobot v3 folder: meta/info.json, meta/tasks.parquet, one data parquet file."""
+def _write_lerobot_v3(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarray]],
+                      language: list | None = None) -> None:
+    """A LeRobot v3 folder laid out as real ones are: one episode per data file, two files per
+    chunk (data/chunk-000/file-000.parquet, file-001, chunk-001/file-000, ...), meta/info.json
+    with its features and path templates, meta/tasks.parquet, meta/episodes/ with its index
+    columns, meta/stats.json, a video file; `language`, if given, a language_persistent list
+    per episode. Frames are stored last to first within each file: the reader must sort."""
     import pyarrow as pa
     import pyarrow.parquet as pq
-    (root / "meta").mkdir(parents=True)
-    (root / "data" / "chunk-000").mkdir(parents=True)
-    features = {k: {"dtype": "float32", "shape": [8]} for k in ("observation.state", "action")}
-    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v3.0", "fps": 20,
-                                                         "features": features}))
+    dim = episodes[0][1].shape[1]
+    one = {"shape": [1], "names": None}
+    features = {"observation.state": {"dtype": "float32", "shape": [dim], "names": None},
+                "action": {"dtype": "float32", "shape": [dim], "names": None},
+                "observation.images.top": {"dtype": "video", "shape": [4, 4, 3], "names": None},
+                **{k: {"dtype": t, **one} for k, t in [
+                    ("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
+                    ("index", "int64"), ("task_index", "int64")]}}
+    if language is not None:
+        features["language_persistent"] = {"dtype": "language", "shape": [1], "names": None}
     tasks = sorted({t for t, _, _ in episodes})
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     pq.write_table(pa.table({"task_index": list(range(len(tasks))), "__index_level_0__": tasks}),
                    root / "meta" / "tasks.parquet")
-    cols = {k: [] for k in ("episode_index", "frame_index", "task_index", "observation.state",
-                            "action")}
+    meta, start = [], 0
     for e, (task, state, action) in enumerate(episodes):
-        for t in reversed(range(len(state))):              # rows out of order: sorted on read
-            for k, v in zip(cols, (e, t, tasks.index(task), state[t].tolist(), action[t].tolist())):
-                cols[k].append(v)
-    pq.write_table(pa.table(cols), root / "data" / "chunk-000" / "file-000.parquet")
+        T, (chunk, file) = len(state), divmod(e, 2)
+        t = np.arange(T)[::-1]                                   # last frame first
+        cols = {"observation.state": state[t].tolist(), "action": action[t].tolist(),
+                "timestamp": pa.array(t / 20, pa.float32()), "frame_index": t,
+                "episode_index": np.full(T, e), "index": start + t,
+                "task_index": np.full(T, tasks.index(task))}
+        if language is not None:
+            cols["language_persistent"] = [language[e]] * T
+        path = root / "data" / f"chunk-{chunk:03d}" / f"file-{file:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(cols), path, row_group_size=T // 2 + 1)   # two row groups
+        meta.append({"episode_index": e, "tasks": [task], "length": T, "data/chunk_index": chunk,
+                     "data/file_index": file, "dataset_from_index": start,
+                     "dataset_to_index": start + T})
+        start += T
+    pq.write_table(pa.Table.from_pylist(meta),
+                   root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    (root / "meta" / "info.json").write_text(json.dumps({
+        "codebase_version": "v3.0", "fps": 20, "total_episodes": len(episodes),
+        "total_frames": start, "total_tasks": len(tasks), "chunks_size": 2,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "features": features}, indent=4))
+    (root / "meta" / "stats.json").write_text(json.dumps({"action": {"mean": [0.0] * dim}}))
+    video = root / "videos" / "observation.images.top" / "chunk-000" / "file-000.mp4"
+    video.parent.mkdir(parents=True)
+    video.write_bytes(bytes(range(256)))
+
+
+def _lerobot_episode(closed=_DATA_CLOSED) -> tuple[str, np.ndarray, np.ndarray]:
+    """The piecewise pick-and-place demo as a LeRobot episode: xyz first in an 8-dim state, the
+    gripper command at action dim 7. With eps 1e-3 it aligns to pick [0, 18), place [18, 60)."""
+    demo = _data_piecewise_demo(_DATA_MOVING, closed)
+    T = len(demo["actions"])
+    state = np.c_[demo["ee_pose"][:, :3], np.zeros((T, 5))]               # (T, 8) xyz first
+    action = np.c_[np.zeros((T, 7)), demo["actions"][:, 6]]               # gripper at dim 7
+    return "pick up the red cube and place it on the plate", state, action
+
+
+def _file_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under root, by relative path: a byte-for-byte snapshot of a folder."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
 
 
 def test_data_align_reads_a_lerobot_v3_folder(tmp_path, capsys):
     demo = _data_piecewise_demo(_DATA_MOVING, _DATA_CLOSED)
-    T = len(demo["actions"])
-    state = np.c_[demo["ee_pose"][:, :3], np.zeros((T, 5))]               # (T, 8) xyz first
-    action = np.c_[np.zeros((T, 7)), demo["actions"][:, 6]]               # gripper at dim 7
-    instr = "pick up the red cube and place it on the plate"
-    _write_lerobot_v3(tmp_path / "ds", [(instr, state, action), (instr, state, action)])
+    _write_lerobot_v3(tmp_path / "ds", [_lerobot_episode(), _lerobot_episode()])
     demos = acvla.load_lerobot(tmp_path / "ds", gripper="action:7")
     np.testing.assert_allclose(demos[0]["ee_pose"][:, :3], demo["ee_pose"][:, :3])
+    np.testing.assert_array_equal(demos[1]["timestamp"], np.arange(60, dtype=np.float32) / 20)
     assert acvla.main(["align", "--lerobot", str(tmp_path / "ds"), "--lerobot-gripper", "action:7",
                        "--eps", "1e-3"]) == 0
     out = capsys.readouterr().out
     assert "aligned 2 / 2 demos" in out and "place it on the plate" in out
     assert acvla.main(["align", "--lerobot", str(tmp_path)]) == 2             # not a dataset
     assert "no meta/info.json" in capsys.readouterr().err
+
+
+def _lerobot_subtask_at(rows: list[dict], t: float) -> str | None:
+    """A frame's sub-task as LeRobot's active_at resolves it: the 'subtask' row with the latest
+    timestamp at or before t."""
+    rows = [r for r in rows if r["style"] == "subtask" and r["timestamp"] <= t]
+    return max(rows, key=lambda r: r["timestamp"])["content"] if rows else None
+
+
+def test_data_lerobot_write_labels_every_frame_and_changes_nothing_else(tmp_path, capsys):
+    import pyarrow.parquet as pq
+    src, out = tmp_path / "ds", tmp_path / "out"
+    _write_lerobot_v3(src, [_lerobot_episode(), _lerobot_episode(closed=[]), _lerobot_episode()])
+    before = _file_bytes(src)
+    flags = ["--lerobot-gripper", "action:7", "--eps", "1e-3"]
+    assert acvla.main(["align", "--lerobot", str(src), "--write", str(out), *flags]) == 0
+    report = capsys.readouterr().out
+    assert "episode 0: 2 sub-tasks from frames 0, 18" in report
+    assert "episode 1: left empty (gripper events [none]" in report
+    assert report.strip().splitlines()[-1].startswith(
+        f"wrote {out}: 2 episodes labelled, 1 left empty, 180 frames, ")
+    assert _file_bytes(src) == before                                   # the source: only read
+    demos = acvla.load_lerobot(src, gripper="action:7")
+    alignments, _ = acvla.align_demos(demos, acvla.decompose_demos(demos, acvla.RuleDecomposer()),
+                                      acvla.AlignConfig(eps=1e-3))
+    files = sorted((src / "data").glob("*/*.parquet"))
+    assert len(files) == 3 and len({f.parent for f in files}) == 2
+    for f in files:
+        old, new = pq.read_table(f), pq.read_table(out / f.relative_to(src))
+        assert new.drop_columns(["language_persistent"]).equals(old)    # same rows, same order
+        assert pq.ParquetFile(out / f.relative_to(src)).num_row_groups == 2
+        for e, t, frame, rows in zip(*(new[c].to_pylist() for c in (
+                "episode_index", "timestamp", "frame_index", "language_persistent"))):
+            al = alignments[e]
+            assert rows == new["language_persistent"][0].as_py()        # one list per episode
+            want = next((s.instruction for s in al.segments if s.start <= frame < s.end), None)
+            assert _lerobot_subtask_at(rows, t) == want, (e, frame)
+            assert all(r["role"] == "assistant" and r["camera"] is None and r["tool_calls"] is None
+                       for r in rows)
+        assert al.ok == bool(rows)
+    assert _lerobot_subtask_at(new["language_persistent"][0].as_py(), 17 / 20) == (
+        "pick up the red cube")                                         # cut at 18, by hand
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info.pop("features").pop("language_persistent") == {"dtype": "language", "shape": [1],
+                                                                "names": None}
+    source_info = json.loads((src / "meta" / "info.json").read_text())
+    assert info == {k: v for k, v in source_info.items() if k != "features"}
+    assert json.loads((out / "meta" / "info.json").read_text())["features"] == {
+        **source_info["features"], "language_persistent": {"dtype": "language", "shape": [1],
+                                                           "names": None}}
+    copied = _file_bytes(out)
+    rewritten = {str(f.relative_to(src)) for f in files} | {"meta/info.json"}
+    assert {k: v for k, v in copied.items() if k not in rewritten} == {
+        k: v for k, v in before.items() if k not in rewritten}      # meta/, videos/: as they were
+    assert set(copied) == set(before)
+    assert acvla.main(["align", "--lerobot", str(src), "--write", str(out), *flags]) == 2
+    assert "already exists" in capsys.readouterr().err                  # never overwritten
+    assert _file_bytes(out) == copied
+
+
+def test_data_lerobot_write_keeps_other_styles_and_replaces_subtasks(tmp_path, capsys):
+    import pyarrow.parquet as pq
+    plan = {"role": "assistant", "content": "grasp, then carry", "style": "plan",
+            "timestamp": 0.0, "camera": None, "tool_calls": None}
+    stale = {**plan, "content": "an older sub-task", "style": "subtask", "timestamp": 0.5}
+    _write_lerobot_v3(tmp_path / "ds", [_lerobot_episode(), _lerobot_episode()],
+                      language=[[plan, stale], [stale]])
+    assert acvla.main(["align", "--lerobot", str(tmp_path / "ds"), "--write", str(tmp_path / "o"),
+                       "--lerobot-gripper", "action:7", "--eps", "1e-3"]) == 0
+    new = [("subtask", "pick up the red cube", 0.0),
+           ("subtask", "place it on the plate", float(np.float32(18 / 20)))]   # float32 stamps
+    for file, kept in [("file-000", [("plan", "grasp, then carry", 0.0)]), ("file-001", [])]:
+        t = pq.read_table(tmp_path / "o" / "data" / "chunk-000" / f"{file}.parquet")
+        assert t.column_names[-1] == "language_persistent" and len(t.column_names) == 8
+        assert [(r["style"], r["content"], r["timestamp"])
+                for r in t["language_persistent"][0].as_py()] == kept + new
+
+
+def test_data_lerobot_write_interrupted_leaves_no_out(tmp_path, capsys, monkeypatch):
+    src, out = tmp_path / "ds", tmp_path / "out"
+    _write_lerobot_v3(src, [_lerobot_episode()] * 3)
+    before = _file_bytes(src)
+    flags = ["--lerobot", str(src), "--write", str(out), "--lerobot-gripper", "action:7"]
+    real, calls = acvla.with_subtask_column, []
+
+    def interrupted_on_the_second_file(*args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt                                     # Ctrl-C midway
+        return real(*args)
+    monkeypatch.setattr(acvla, "with_subtask_column", interrupted_on_the_second_file)
+    assert acvla.main(["align", *flags]) == 130
+    assert len(calls) == 2 and sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    monkeypatch.undo()
+    script = """if True:
+        import os, sys, acvla
+        real, calls = acvla.with_subtask_column, []
+        def killed_on_the_third_file(*args):
+            calls.append(1)
+            if len(calls) == 3:
+                print("midway", flush=True)
+                os.kill(os.getpid(), 9)                      # no handler runs, no cleanup
+            return real(*args)
+        acvla.with_subtask_column = killed_on_the_third_file
+        sys.exit(acvla.main(["align", *sys.argv[1:]]))"""
+    run = subprocess.run([sys.executable, "-c", script, *flags], capture_output=True, text=True,
+                         cwd=Path(__file__).parent)
+    assert run.returncode == -9 and "midway" in run.stdout, run.stderr
+    assert not out.exists() and (tmp_path / ".out.partial").is_dir()
+    assert acvla.main(["align", *flags]) == 0                            # then a clean rerun
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "out"]
+    assert _file_bytes(src) == before
 
 
 def test_data_cli_decompose_and_align(tmp_path, capsys):
