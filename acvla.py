@@ -2352,10 +2352,9 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
     """A local LeRobot v3 dataset -> demo dicts for decompose_demos / align_demos, without images
     (the aligner reads poses, the gripper and the instruction). Reads meta/info.json,
     meta/tasks.parquet (task strings and their task_index) and data/*/*.parquet (a row per frame:
-    episode_index, frame_index, task_index, timestamp, state and action vectors). ee_pose =
-    state[:, xyz] with zero rpy; the `gripper` column (action:N or state:N) becomes both
-    actions[:, 6] (for --gripper command: > 0 closed, LIBERO's sign) and the opening (--gripper
-    opening); 'timestamp' (T,) float32 is the column's, or frame_index / fps without one."""
+    episode_index, frame_index, task_index, timestamp, state, action). ee_pose = state[:, xyz]
+    with zero rpy; the `gripper` column (action:N or state:N) becomes both actions[:, 6] (for
+    --gripper command: > 0 closed, LIBERO's sign) and the opening (--gripper opening)."""
     try:
         import pyarrow.parquet as pq
     except ImportError:
@@ -2373,9 +2372,8 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
           f"with --lerobot-state")
     files = sorted((root / "data").glob("*/*.parquet"))
     check(bool(files), where, "no data/*/*.parquet files")
-    stamp = [c for c in ["timestamp"] if c in info["features"]]        # LeRobot always has it
-    rows = [r for f in files for r in pq.read_table(f, columns=[
-        "episode_index", "frame_index", "task_index", state_key, "action", *stamp]).to_pylist()]
+    rows = [r for f in files for r in pq.read_table(f, columns=["episode_index", "frame_index",
+            "task_index", "timestamp", state_key, "action"]).to_pylist()]
     tasks = {r["task_index"]: next(v for v in r.values() if isinstance(v, str))
              for r in pq.read_table(root / "meta" / "tasks.parquet").to_pylist()}
     episodes: dict[int, list[dict]] = {}
@@ -2389,28 +2387,27 @@ def load_lerobot(folder: str | Path, state_key: str = "observation.state", xyz=(
         actions = np.zeros((len(ep), 7))
         actions[:, 6] = g
         demos.append({"ee_pose": np.c_[state[:, list(xyz)], np.zeros((len(ep), 3))],
-                      "gripper": g, "actions": actions, "timestamp": np.asarray(
-                          [r.get("timestamp", r["frame_index"] / info.get("fps", 1)) for r in ep],
-                          np.float32),
+                      "gripper": g, "actions": actions,                    # timestamp: (T,) s
+                      "timestamp": np.asarray([r["timestamp"] for r in ep], np.float32),
                       "meta": {"instruction": tasks[ep[0]["task_index"]], "episode_index": e}})
     return demos
 
 
 def lerobot_subtask_rows(segments: list[Segment], timestamps: np.ndarray) -> list[dict]:
-    """An episode's segments -> its LeRobot `language_persistent` rows, one per sub-task, stamped
-    with its first frame's timestamp: LeRobot's active_at(t, style='subtask') picks the row with
-    the latest timestamp <= t, which is the segment holding frame t."""
+    """An episode's segments -> its LeRobot `language_persistent` rows, each stamped with its
+    first frame's time, so LeRobot's active_at(t, style='subtask') gives the segment holding t."""
     return [{"role": "assistant", "content": s.instruction, "style": "subtask",
              "timestamp": float(timestamps[s.start]), "camera": None, "tool_calls": None}
             for s in segments]
 
 
 def with_subtask_column(table, rows: dict[int, list[dict]]):
-    """A data file's table -> the same rows, in order, with `language_persistent`: each frame
-    holds its episode's whole list (LeRobot's layout, sorted as its writer sorts); rows of other
-    styles already there are kept, 'subtask' rows replaced by rows[episode] (none if absent)."""
+    """A data file's table -> the same with `language_persistent` (last): each frame holds its
+    episode's whole list, sorted as LeRobot's writer sorts; rows of other styles already there
+    are kept, 'subtask' rows replaced by rows[episode] (none where it has none)."""
     import pyarrow as pa
-    name, had = "language_persistent", "language_persistent" in table.column_names
+    name = "language_persistent"
+    had = name in table.column_names
     row = pa.struct([pa.field("role", pa.string(), False), ("content", pa.string()),
                      ("style", pa.string()), pa.field("timestamp", pa.float32(), False),
                      ("camera", pa.string()), ("tool_calls", pa.list_(pa.string()))])
@@ -2421,16 +2418,14 @@ def with_subtask_column(table, rows: dict[int, list[dict]]):
                     key=lambda r: (r["timestamp"], r["style"] or "", r["role"] or ""))
              for e, o in zip(episodes, old)]
     column = pa.array(lists, table.schema.field(name).type if had else pa.list_(row))
-    if had:                                              # in its place, its type kept
-        return table.set_column(table.column_names.index(name), name, column.take(of_frame))
-    return table.append_column(name, column.take(of_frame))
+    return table.drop_columns([name] if had else []).append_column(name, column.take(of_frame))
 
 
 def write_lerobot_subtasks(folder: str | Path, out: str | Path, rows: dict[int, list[dict]]):
-    """Copy a LeRobot v3 folder to the new folder out with `language_persistent` from rows: each
-    data file rewritten (same rows, order, row groups, plus that column), meta/info.json
-    declaring it, videos/ and images/ hard-linked (copied across disks), the rest copied. Built
-    in .out.partial beside out, renamed at the end: out is whole or absent; the source only read."""
+    """Copy a LeRobot v3 folder to the new folder out, its data files rewritten (same rows, order
+    and row groups) with_subtask_column(rows), meta/info.json declaring it, videos/ and images/
+    hard-linked (copied across disks), the rest copied. Built in .out.partial beside out and
+    renamed at the end, so out is whole or absent; the source is only read."""
     import shutil
     import pyarrow.parquet as pq
     src, out = Path(folder), Path(out)
@@ -2483,13 +2478,13 @@ def cmd_align(args) -> int:
     print_alignment_report(demos, subtasks, alignments, fit, args.show)
     if not args.write:
         return 0
-    rows = {}
     for d, al in zip(demos, alignments):
-        rows[d["meta"]["episode_index"]] = lerobot_subtask_rows(al.segments, d["timestamp"])
-        print(f"episode {d['meta']['episode_index']}: {len(al.segments)} sub-tasks from frames "
-              f"{', '.join(str(s.start) for s in al.segments)}" if al.ok else f"episode "
-              f"{d['meta']['episode_index']}: left empty ({al.reason})")
-    write_lerobot_subtasks(args.lerobot, args.write, rows)
+        print(f"episode {d['meta']['episode_index']}: " + (f"{len(al.segments)} sub-tasks from "
+              f"frames {', '.join(str(s.start) for s in al.segments)}" if al.ok else
+              f"left empty ({al.reason})"))
+    write_lerobot_subtasks(args.lerobot, args.write, {d["meta"]["episode_index"]:
+                           lerobot_subtask_rows(al.segments, d["timestamp"])
+                           for d, al in zip(demos, alignments)})
     n_ok = sum(al.ok for al in alignments)
     print(f"wrote {args.write}: {n_ok} episodes labelled, {len(demos) - n_ok} left empty, "
           f"{sum(len(d['actions']) for d in demos)} frames, {time.time() - t0:.1f} s")

@@ -931,11 +931,12 @@ def test_readme_use_it_on_your_data_runs(capsys):
 
 def _write_lerobot_v3(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarray]],
                       language: list | None = None) -> None:
-    """A LeRobot v3 folder laid out as real ones are: one episode per data file, two files per
-    chunk (data/chunk-000/file-000.parquet, file-001, chunk-001/file-000, ...), meta/info.json
-    with its features and path templates, meta/tasks.parquet, meta/episodes/ with its index
-    columns, meta/stats.json, a video file; `language`, if given, a language_persistent list
-    per episode. Frames are stored last to first within each file: the reader must sort."""
+    """A LeRobot v3 folder laid out as real ones are: two episodes per data file, two files per
+    chunk (data/chunk-000/file-000.parquet, file-001, chunk-001/file-000, ...), one row group
+    per episode, meta/info.json with its features and path templates, meta/tasks.parquet,
+    meta/episodes/ with its index columns, meta/stats.json, a video file; `language`, if given,
+    a language_persistent list per episode. Each episode's frames are stored last to first: the
+    reader must sort."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     dim = episodes[0][1].shape[1]
@@ -952,9 +953,9 @@ def _write_lerobot_v3(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarr
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     pq.write_table(pa.table({"task_index": list(range(len(tasks))), "__index_level_0__": tasks}),
                    root / "meta" / "tasks.parquet")
-    meta, start = [], 0
+    meta, files, start = [], {}, 0
     for e, (task, state, action) in enumerate(episodes):
-        T, (chunk, file) = len(state), divmod(e, 2)
+        T, (chunk, file) = len(state), divmod(e // 2, 2)
         t = np.arange(T)[::-1]                                   # last frame first
         cols = {"observation.state": state[t].tolist(), "action": action[t].tolist(),
                 "timestamp": pa.array(t / 20, pa.float32()), "frame_index": t,
@@ -962,13 +963,17 @@ def _write_lerobot_v3(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarr
                 "task_index": np.full(T, tasks.index(task))}
         if language is not None:
             cols["language_persistent"] = [language[e]] * T
-        path = root / "data" / f"chunk-{chunk:03d}" / f"file-{file:03d}.parquet"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(cols), path, row_group_size=T // 2 + 1)   # two row groups
+        files.setdefault(f"data/chunk-{chunk:03d}/file-{file:03d}.parquet", []).append(
+            pa.table(cols))
         meta.append({"episode_index": e, "tasks": [task], "length": T, "data/chunk_index": chunk,
                      "data/file_index": file, "dataset_from_index": start,
                      "dataset_to_index": start + T})
         start += T
+    for path, tables in files.items():
+        (root / path).parent.mkdir(parents=True, exist_ok=True)
+        with pq.ParquetWriter(root / path, tables[0].schema) as writer:
+            for table in tables:                                 # one row group per episode
+                writer.write_table(table)
     pq.write_table(pa.Table.from_pylist(meta),
                    root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
     (root / "meta" / "info.json").write_text(json.dumps({
@@ -1013,6 +1018,13 @@ def test_data_align_reads_a_lerobot_v3_folder(tmp_path, capsys):
     assert "no meta/info.json" in capsys.readouterr().err
 
 
+def _row_groups(path: Path) -> list[int]:
+    """The rows of each row group of a parquet file."""
+    import pyarrow.parquet as pq
+    meta = pq.ParquetFile(path).metadata
+    return [meta.row_group(g).num_rows for g in range(meta.num_row_groups)]
+
+
 def _lerobot_subtask_at(rows: list[dict], t: float) -> str | None:
     """A frame's sub-task as LeRobot's active_at resolves it: the 'subtask' row with the latest
     timestamp at or before t."""
@@ -1021,9 +1033,11 @@ def _lerobot_subtask_at(rows: list[dict], t: float) -> str | None:
 
 
 def test_data_lerobot_write_labels_every_frame_and_changes_nothing_else(tmp_path, capsys):
+    import pyarrow as pa
     import pyarrow.parquet as pq
     src, out = tmp_path / "ds", tmp_path / "out"
-    _write_lerobot_v3(src, [_lerobot_episode(), _lerobot_episode(closed=[]), _lerobot_episode()])
+    _write_lerobot_v3(src, [_lerobot_episode(), _lerobot_episode(closed=[]), *[
+        _lerobot_episode()] * 3])
     before = _file_bytes(src)
     flags = ["--lerobot-gripper", "action:7", "--eps", "1e-3"]
     assert acvla.main(["align", "--lerobot", str(src), "--write", str(out), *flags]) == 0
@@ -1031,43 +1045,50 @@ def test_data_lerobot_write_labels_every_frame_and_changes_nothing_else(tmp_path
     assert "episode 0: 2 sub-tasks from frames 0, 18" in report
     assert "episode 1: left empty (gripper events [none]" in report
     assert report.strip().splitlines()[-1].startswith(
-        f"wrote {out}: 2 episodes labelled, 1 left empty, 180 frames, ")
+        f"wrote {out}: 4 episodes labelled, 1 left empty, 300 frames, ")
     assert _file_bytes(src) == before                                   # the source: only read
     demos = acvla.load_lerobot(src, gripper="action:7")
     alignments, _ = acvla.align_demos(demos, acvla.decompose_demos(demos, acvla.RuleDecomposer()),
                                       acvla.AlignConfig(eps=1e-3))
     files = sorted((src / "data").glob("*/*.parquet"))
     assert len(files) == 3 and len({f.parent for f in files}) == 2
+    row = pa.struct([pa.field("role", pa.string(), False), ("content", pa.string()),
+                     ("style", pa.string()), pa.field("timestamp", pa.float32(), False),
+                     ("camera", pa.string()), ("tool_calls", pa.list_(pa.string()))])
+    seen = set()
     for f in files:
         old, new = pq.read_table(f), pq.read_table(out / f.relative_to(src))
         assert new.drop_columns(["language_persistent"]).equals(old)    # same rows, same order
-        assert pq.ParquetFile(out / f.relative_to(src)).num_row_groups == 2
+        assert new.schema.field("language_persistent").type == pa.list_(row)   # LeRobot's
+        assert _row_groups(out / f.relative_to(src)) == _row_groups(f) == [60] * len(set(
+            old["episode_index"].to_pylist()))                          # one per episode, kept
+        lists = {}
         for e, t, frame, rows in zip(*(new[c].to_pylist() for c in (
                 "episode_index", "timestamp", "frame_index", "language_persistent"))):
             al = alignments[e]
-            assert rows == new["language_persistent"][0].as_py()        # one list per episode
+            assert rows == lists.setdefault(e, rows)                    # one list per episode
             want = next((s.instruction for s in al.segments if s.start <= frame < s.end), None)
             assert _lerobot_subtask_at(rows, t) == want, (e, frame)
             assert all(r["role"] == "assistant" and r["camera"] is None and r["tool_calls"] is None
                        for r in rows)
-        assert al.ok == bool(rows)
-    assert _lerobot_subtask_at(new["language_persistent"][0].as_py(), 17 / 20) == (
-        "pick up the red cube")                                         # cut at 18, by hand
+            assert al.ok == bool(rows) and len(rows) == len(al.segments)
+            seen.add(e)
+    assert seen == set(range(5))
+    first = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet")
+    assert [(r["content"], r["timestamp"]) for r in first["language_persistent"][0].as_py()] == [
+        ("pick up the red cube", 0.0), ("place it on the plate", np.float32(18 / 20))]   # by hand
     info = json.loads((out / "meta" / "info.json").read_text())
-    assert info.pop("features").pop("language_persistent") == {"dtype": "language", "shape": [1],
-                                                                "names": None}
     source_info = json.loads((src / "meta" / "info.json").read_text())
-    assert info == {k: v for k, v in source_info.items() if k != "features"}
-    assert json.loads((out / "meta" / "info.json").read_text())["features"] == {
-        **source_info["features"], "language_persistent": {"dtype": "language", "shape": [1],
-                                                           "names": None}}
+    assert info == {**source_info, "features": {**source_info["features"], "language_persistent": {
+        "dtype": "language", "shape": [1], "names": None}}}
     copied = _file_bytes(out)
     rewritten = {str(f.relative_to(src)) for f in files} | {"meta/info.json"}
     assert {k: v for k, v in copied.items() if k not in rewritten} == {
         k: v for k, v in before.items() if k not in rewritten}      # meta/, videos/: as they were
     assert set(copied) == set(before)
     assert acvla.main(["align", "--lerobot", str(src), "--write", str(out), *flags]) == 2
-    assert "already exists" in capsys.readouterr().err                  # never overwritten
+    err = capsys.readouterr().err
+    assert "already exists" in err and err.count("\n") == 1             # one line, no overwrite
     assert _file_bytes(out) == copied
 
 
@@ -1076,22 +1097,26 @@ def test_data_lerobot_write_keeps_other_styles_and_replaces_subtasks(tmp_path, c
     plan = {"role": "assistant", "content": "grasp, then carry", "style": "plan",
             "timestamp": 0.0, "camera": None, "tool_calls": None}
     stale = {**plan, "content": "an older sub-task", "style": "subtask", "timestamp": 0.5}
-    _write_lerobot_v3(tmp_path / "ds", [_lerobot_episode(), _lerobot_episode()],
-                      language=[[plan, stale], [stale]])
+    _write_lerobot_v3(tmp_path / "ds", [_lerobot_episode(), _lerobot_episode(), _lerobot_episode(
+        closed=[])], language=[[plan, stale], [stale], [stale, plan]])
     assert acvla.main(["align", "--lerobot", str(tmp_path / "ds"), "--write", str(tmp_path / "o"),
                        "--lerobot-gripper", "action:7", "--eps", "1e-3"]) == 0
     new = [("subtask", "pick up the red cube", 0.0),
            ("subtask", "place it on the plate", float(np.float32(18 / 20)))]   # float32 stamps
-    for file, kept in [("file-000", [("plan", "grasp, then carry", 0.0)]), ("file-001", [])]:
-        t = pq.read_table(tmp_path / "o" / "data" / "chunk-000" / f"{file}.parquet")
+    kept = ("plan", "grasp, then carry", 0.0)
+    got = {}
+    for f in sorted((tmp_path / "o" / "data").glob("*/*.parquet")):
+        t = pq.read_table(f)
         assert t.column_names[-1] == "language_persistent" and len(t.column_names) == 8
-        assert [(r["style"], r["content"], r["timestamp"])
-                for r in t["language_persistent"][0].as_py()] == kept + new
+        for e, rows in zip(t["episode_index"].to_pylist(), t["language_persistent"].to_pylist()):
+            assert [(r["style"], r["content"], r["timestamp"]) for r in rows] == got.setdefault(
+                e, [(r["style"], r["content"], r["timestamp"]) for r in rows])
+    assert got == {0: [kept, *new], 1: new, 2: [kept]}       # episode 2 cannot be cut: no subtask
 
 
 def test_data_lerobot_write_interrupted_leaves_no_out(tmp_path, capsys, monkeypatch):
     src, out = tmp_path / "ds", tmp_path / "out"
-    _write_lerobot_v3(src, [_lerobot_episode()] * 3)
+    _write_lerobot_v3(src, [_lerobot_episode()] * 5)                    # three data files
     before = _file_bytes(src)
     flags = ["--lerobot", str(src), "--write", str(out), "--lerobot-gripper", "action:7"]
     real, calls = acvla.with_subtask_column, []
@@ -1119,7 +1144,7 @@ def test_data_lerobot_write_interrupted_leaves_no_out(tmp_path, capsys, monkeypa
     run = subprocess.run([sys.executable, "-c", script, *flags], capture_output=True, text=True,
                          cwd=Path(__file__).parent)
     assert run.returncode == -9 and "midway" in run.stdout, run.stderr
-    assert not out.exists() and (tmp_path / ".out.partial").is_dir()
+    assert not out.exists() and (tmp_path / ".out.partial").is_dir()   # hidden, no OUT
     assert acvla.main(["align", *flags]) == 0                            # then a clean rerun
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "out"]
     assert _file_bytes(src) == before
