@@ -6,20 +6,21 @@ The training recipe of the AC-VLA paper, top to bottom, written to be read and c
               or any OpenAI-compatible LLM), and a proprioceptive aligner cuts each demo at
               gripper transitions and low-displacement chunks (eq. 2);
   sec. 3.2.2  mixed training: every mini-batch holds a fixed share r of sub-task samples; the
-              policy is pi0.5-style, a DiT action head trained by flow matching (eq. 3-4),
-              plus a training-only loss on where the hand goes next (SubgoalLoss, README);
+              policy is pi0.5-style, a DiT action head trained by flow matching (eq. 3-4);
   sec. 3.3    state-conditioned asymmetric masking: the wrist view is hidden from attention
-              while the gripper holds an object, at training time only.
-The experiments (paper Tables 2-3, Figure 5, the instruction swap, speed) are in the appendix at
-the end; the benchmark and its evaluation harness are in sim_tasks.py.
+              while the gripper holds an object, at training time only;
+  beyond      recombined and rephrased instructions and a training-only loss on where the hand
+              goes next, our additions, in one section of their own.
+The benchmark and its evaluation harness are in sim_tasks.py; the paper's experiments (Tables 2-3,
+Figure 5) in experiments/.
 
 Commands (CPU):
     python acvla.py train --tiny                         # the whole recipe in about a minute
     python acvla.py train                                # the default policy
     python acvla.py decompose "pick up the red cube and place it on the plate"
-    python acvla.py align --demos data/demos             # eps, cuts, a timeline, a score
+    python acvla.py align --demos data/demos             # eps, cuts, a timeline
     python acvla.py eval --ckpt runs/default/checkpoint.pt --episodes 20
-    python -m pytest -q test_acvla.py
+    python -m pytest -q test_acvla.py experiments/test_experiments.py
 
 Shape legend:
     B  batch            T  steps of one demo       M  steps of all demos, concatenated
@@ -1148,108 +1149,6 @@ def build_dataset(demos: list[dict], alignments: list[Alignment], horizon: int,
                        segment, recombined, phrases)
 
 
-# Recombined instructions (a relabelling of full-demo samples; TrainConfig.recombine). While the
-# hand carries out one sub-task of a pick-and-place demo, the other sub-task's phrase does not
-# change what it should do: during "place it on the plate" the full instruction may name any
-# object, during "pick up the bowl" any target. So the full instruction with that phrase swapped
-# for another demo's (same suite) labels the step as correctly as its own, and the pick phrase
-# stops predicting the target. Recombined strings can be instructions no demo shows whole (the
-# out-of-distribution ones among them); a whole trajectory of such a pair is never shown.
-#   "pick up the red cube on the shelf and place it on the plate", during the place, becomes
-#   "pick up the red cube in front of the shelf and place it on the plate"
-def subtask_phrase(subtask: str) -> str:
-    """What a pick or place sub-task names: 'pick up the bowl' -> 'the bowl', 'place it on
-    the plate' -> 'on the plate' (the grammar's two leading words dropped)."""
-    return subtask.split(" ", 2)[-1]
-
-
-def pick_place_phrases(demos: list[dict], alignments: list[Alignment]) -> dict[str, tuple]:
-    """Full instruction -> (suite, pick phrase, place phrase), read from the decomposer's own
-    sub-instructions of aligned demos of one 'pick up X' and one 'place it Y'."""
-    out = {}
-    for d, al in zip(demos, alignments):
-        subs = [s.instruction for s in al.segments] if al.ok else []
-        if len(subs) == 2 and subs[0].startswith("pick up ") and subs[1].startswith("place it "):
-            instr = check_instruction(d["meta"]["instruction"])    # as build_dataset keys it
-            out[instr] = (d["meta"].get("suite", ""), *map(subtask_phrase, subs))
-    return out
-
-
-def recombinations(demos: list[dict], alignments: list[Alignment],
-                   pairs: str = "suite") -> dict[str, dict[int, dict]]:
-    """Full instruction -> {sub-task k: {the instruction with the OTHER sub-task's phrase swapped
-    for another phrase of that kind: its (pick, place) phrases}}. pairs = 'suite': any phrase
-    of the same suite, so the pairs no demo shows (a test or held-out instruction among them)
-    are said too; 'train': only a phrase that some demo pairs with the phrase kept, so every
-    string said is a (pick, place) pair of the demos. Only instructions whose two phrases occur
-    once each in them take part."""
-    whole = {i: p for i, p in pick_place_phrases(demos, alignments).items()
-             if all(i.lower().count(q) == 1 for q in p[1:])}
-
-    def pool(suite, j, phrases):     # the phrases that may stand in for phrases[j]
-        return (suite, j) if pairs == "suite" else (suite, j, phrases[1 - j])
-
-    pools: dict[tuple, set[str]] = {}
-    for suite, *phrases in whole.values():
-        for j, p in enumerate(phrases):
-            pools.setdefault(pool(suite, j, phrases), set()).add(p)
-    out = {}
-    for instr, (suite, *phrases) in whole.items():
-        # during sub-task k the phrase of sub-task j = 1 - k is swapped for q
-        out[instr] = {k: {instr.lower().replace(phrases[j], q): (q, phrases[1]) if j == 0
-                          else (phrases[0], q)
-                          for q in sorted(pools[pool(suite, j, phrases)] - {phrases[j]})}
-                      for k, j in ((0, 1), (1, 0))}
-    return out
-
-
-def recombine(ds: DemoDataset, rows: np.ndarray, instr: torch.Tensor, prob: float,
-              generator: torch.Generator) -> torch.Tensor:
-    """(B,) instruction ids of a batch -> the same with each full-demo sample that has
-    recombinations relabelled, with probability prob, by one of them drawn uniformly."""
-    s = ds.samples[np.asarray(rows, np.int64)]                             # (B, 5)
-    k = ds.segment[s[:, SAMPLE_STEP]]                                      # (B,)
-    draw, which = torch.rand(2, len(rows), generator=generator, device=generator.device).tolist()
-    out = instr.tolist()
-    for b, (i, kb, sub) in enumerate(zip(out, k.tolist(), s[:, SAMPLE_IS_SUB].tolist())):
-        alts = ds.recombined.get((i, kb))
-        if alts is not None and not sub and draw[b] < prob:
-            out[b] = int(alts[int(which[b] * len(alts))])
-    return torch.tensor(out, dtype=instr.dtype)
-
-
-# Rephrased instructions (TrainConfig.rephrase): a full-demo sample of one pick and one place is
-# told, now and then, with other verbs around the same two phrases, so that the scene's own
-# verbs stop being a cue and other phrasings (LIBERO's "pick up X and place it in Y" among them,
-# which training never says) are read by their phrases.
-#   "put the bowl on the plate" may be told "take the bowl and set it on the plate"
-REPHRASINGS = ("move {x} {y}", "take {x} and set it {y}", "grab {x} and drop it {y}")
-
-
-def rephrasings(ds: DemoDataset) -> dict[int, np.ndarray]:
-    """Instruction id -> ids of it told in each of REPHRASINGS, for every full and recombined
-    instruction of one pick and one place (ds.phrases); the new strings are appended to
-    ds.instructions."""
-    vocab = {s: i for i, s in enumerate(ds.instructions)}
-    out = {i: np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab)) for t in REPHRASINGS])
-           for i, (x, y) in sorted((ds.phrases or {}).items())}
-    ds.instructions.extend(list(vocab)[len(ds.instructions):])
-    return out
-
-
-def rephrase(instr: torch.Tensor, is_sub: torch.Tensor, alts: dict[int, np.ndarray], prob: float,
-             generator: torch.Generator) -> torch.Tensor:
-    """(B,) instruction ids -> the same with each full-demo sample that has rephrasings told,
-    with probability prob, in one of them drawn uniformly."""
-    draw, which = torch.rand(2, len(instr), generator=generator, device=generator.device).tolist()
-    out = instr.tolist()
-    for b, (i, sub) in enumerate(zip(out, is_sub.tolist())):
-        a = alts.get(i)
-        if a is not None and not sub and draw[b] < prob:
-            out[b] = int(a[int(which[b] * len(a))])
-    return torch.tensor(out, dtype=instr.dtype)
-
-
 # "At each training step, mini-batches are sampled from D_full and D_sub with a fixed ratio":
 # every batch holds exactly n_sub = round(r * B) sub-task samples (Python's round: half to even)
 # and B - n_sub full-demo samples. Each pool is walked in a fresh random permutation per pass,
@@ -1778,6 +1677,115 @@ def wrist_mask(place: torch.Tensor, mask_prob: float, generator: torch.Generator
     return place & (draw < mask_prob)
 
 
+# ==============================================================================================
+# Beyond the paper: recombined and rephrased instructions, a loss on where the hand goes next
+# ==============================================================================================
+# Three additions of ours, each a row of Table 2 (README), built from the decomposition and the
+# aligner's cuts alone; none changes the policy or inference. Two smaller ones stay where they
+# are used: the policy sees the hand's height besides the finger opening (policy_state), and
+# training adds Gaussian noise to the normalised state (model_inputs, TrainConfig.state_noise).
+# Recombined instructions (a relabelling of full-demo samples; TrainConfig.recombine). While the
+# hand carries out one sub-task of a pick-and-place demo, the other sub-task's phrase does not
+# change what it should do: during "place it on the plate" the full instruction may name any
+# object, during "pick up the bowl" any target. So the full instruction with that phrase swapped
+# for another demo's (same suite) labels the step as correctly as its own, and the pick phrase
+# stops predicting the target. Recombined strings can be instructions no demo shows whole (the
+# out-of-distribution ones among them); a whole trajectory of such a pair is never shown.
+#   "pick up the red cube on the shelf and place it on the plate", during the place, becomes
+#   "pick up the red cube in front of the shelf and place it on the plate"
+def subtask_phrase(subtask: str) -> str:
+    """What a pick or place sub-task names: 'pick up the bowl' -> 'the bowl', 'place it on
+    the plate' -> 'on the plate' (the grammar's two leading words dropped)."""
+    return subtask.split(" ", 2)[-1]
+
+
+def pick_place_phrases(demos: list[dict], alignments: list[Alignment]) -> dict[str, tuple]:
+    """Full instruction -> (suite, pick phrase, place phrase), read from the decomposer's own
+    sub-instructions of aligned demos of one 'pick up X' and one 'place it Y'."""
+    out = {}
+    for d, al in zip(demos, alignments):
+        subs = [s.instruction for s in al.segments] if al.ok else []
+        if len(subs) == 2 and subs[0].startswith("pick up ") and subs[1].startswith("place it "):
+            instr = check_instruction(d["meta"]["instruction"])    # as build_dataset keys it
+            out[instr] = (d["meta"].get("suite", ""), *map(subtask_phrase, subs))
+    return out
+
+
+def recombinations(demos: list[dict], alignments: list[Alignment],
+                   pairs: str = "suite") -> dict[str, dict[int, dict]]:
+    """Full instruction -> {sub-task k: {the instruction with the OTHER sub-task's phrase swapped
+    for another phrase of that kind: its (pick, place) phrases}}. pairs = 'suite': any phrase
+    of the same suite, so the pairs no demo shows (a test or held-out instruction among them)
+    are said too; 'train': only a phrase that some demo pairs with the phrase kept, so every
+    string said is a (pick, place) pair of the demos. Only instructions whose two phrases occur
+    once each in them take part."""
+    whole = {i: p for i, p in pick_place_phrases(demos, alignments).items()
+             if all(i.lower().count(q) == 1 for q in p[1:])}
+
+    def pool(suite, j, phrases):     # the phrases that may stand in for phrases[j]
+        return (suite, j) if pairs == "suite" else (suite, j, phrases[1 - j])
+
+    pools: dict[tuple, set[str]] = {}
+    for suite, *phrases in whole.values():
+        for j, p in enumerate(phrases):
+            pools.setdefault(pool(suite, j, phrases), set()).add(p)
+    out = {}
+    for instr, (suite, *phrases) in whole.items():
+        # during sub-task k the phrase of sub-task j = 1 - k is swapped for q
+        out[instr] = {k: {instr.lower().replace(phrases[j], q): (q, phrases[1]) if j == 0
+                          else (phrases[0], q)
+                          for q in sorted(pools[pool(suite, j, phrases)] - {phrases[j]})}
+                      for k, j in ((0, 1), (1, 0))}
+    return out
+
+
+def recombine(ds: DemoDataset, rows: np.ndarray, instr: torch.Tensor, prob: float,
+              generator: torch.Generator) -> torch.Tensor:
+    """(B,) instruction ids of a batch -> the same with each full-demo sample that has
+    recombinations relabelled, with probability prob, by one of them drawn uniformly."""
+    s = ds.samples[np.asarray(rows, np.int64)]                             # (B, 5)
+    k = ds.segment[s[:, SAMPLE_STEP]]                                      # (B,)
+    draw, which = torch.rand(2, len(rows), generator=generator, device=generator.device).tolist()
+    out = instr.tolist()
+    for b, (i, kb, sub) in enumerate(zip(out, k.tolist(), s[:, SAMPLE_IS_SUB].tolist())):
+        alts = ds.recombined.get((i, kb))
+        if alts is not None and not sub and draw[b] < prob:
+            out[b] = int(alts[int(which[b] * len(alts))])
+    return torch.tensor(out, dtype=instr.dtype)
+
+
+# Rephrased instructions (TrainConfig.rephrase): a full-demo sample of one pick and one place is
+# told, now and then, with other verbs around the same two phrases, so that the scene's own
+# verbs stop being a cue and other phrasings (LIBERO's "pick up X and place it in Y" among them,
+# which training never says) are read by their phrases.
+#   "put the bowl on the plate" may be told "take the bowl and set it on the plate"
+REPHRASINGS = ("move {x} {y}", "take {x} and set it {y}", "grab {x} and drop it {y}")
+
+
+def rephrasings(ds: DemoDataset) -> dict[int, np.ndarray]:
+    """Instruction id -> ids of it told in each of REPHRASINGS, for every full and recombined
+    instruction of one pick and one place (ds.phrases); the new strings are appended to
+    ds.instructions."""
+    vocab = {s: i for i, s in enumerate(ds.instructions)}
+    out = {i: np.array([vocab.setdefault(t.format(x=x, y=y), len(vocab)) for t in REPHRASINGS])
+           for i, (x, y) in sorted((ds.phrases or {}).items())}
+    ds.instructions.extend(list(vocab)[len(ds.instructions):])
+    return out
+
+
+def rephrase(instr: torch.Tensor, is_sub: torch.Tensor, alts: dict[int, np.ndarray], prob: float,
+             generator: torch.Generator) -> torch.Tensor:
+    """(B,) instruction ids -> the same with each full-demo sample that has rephrasings told,
+    with probability prob, in one of them drawn uniformly."""
+    draw, which = torch.rand(2, len(instr), generator=generator, device=generator.device).tolist()
+    out = instr.tolist()
+    for b, (i, sub) in enumerate(zip(out, is_sub.tolist())):
+        a = alts.get(i)
+        if a is not None and not sub and draw[b] < prob:
+            out[b] = int(a[int(which[b] * len(a))])
+    return torch.tensor(out, dtype=instr.dtype)
+
+
 def subgoal_vectors(ds: DemoDataset) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) xy (m) from each step's hand to where its demo's gripper command next changes (the
     grasp during a pick, the release over the receptacle during a place), from the demo's own
@@ -1823,7 +1831,7 @@ class SubgoalLoss(nn.Module):
 # ==============================================================================================
 # Every random draw comes from generators seeded by (seed, step) or by the seed alone, so a run
 # resumed from a checkpoint continues exactly as if it had never stopped.
-CKPT_FORMAT = "acvla-checkpoint-4"   # history in README, "Layout of a run"
+CKPT_FORMAT = "acvla-checkpoint-4"   # earlier formats: results/README.md
 NOT_WEIGHTS = ("out", "device", "log_every", "ckpt_every", "exec_steps")  # change no weight
 
 
