@@ -14,6 +14,7 @@ written beside the table as soon as it is evaluated.
 from __future__ import annotations
 
 import argparse
+import collections
 import functools
 import json
 import math
@@ -112,6 +113,14 @@ def summarise_row(per_seed: list[dict]) -> dict:
         vals = [float(np.mean([r["suites"][s]["success"] for s in suites])) for r in per_seed]
         n = per_seed[0]["episodes_per_seed"] * sum(len(sim_tasks.TASKS[s]) for s in suites)
         out[key] = {"mean": float(np.mean(vals)), "per_seed": vals, "ci95": interval95(vals, n)}
+    scored = sim_tasks.VAL_SUITES + sim_tasks.OOD_SUITES
+    out["pairs"] = {t: float(np.mean([r["suites"][s]["per_task"][t] for r in per_seed]))
+                    for s in scored for t in per_seed[0]["suites"][s]["per_task"]}
+    failures = collections.Counter()                  # failure kind -> episodes, all seeds
+    for r in per_seed:
+        for s in scored:
+            failures.update(r["suites"][s]["failures"])
+    out["failures"] = dict(failures.most_common())
     return out
 
 
@@ -178,6 +187,17 @@ def format_ablation(summary: dict) -> str:
                                       "goal_ood", "ood")]
         seeds = ",".join(map(str, summary["row_seeds"][row]))
         lines.append(f"| {row} | {' | '.join(marks)} | {seeds} | {' | '.join(cells)} | {per} |")
+    if any("pairs" in s for s in summary["rows"].values()):
+        lines += ["", "Per pair (success %, mean over seeds; validation and test pairs 0-4) and "
+                  "how the episodes of those suites failed", "",
+                  "| Row | Spatial-Val | Goal-Val | Spatial-OOD | Goal-OOD | failures |",
+                  "|---|---|---|---|---|---|"]
+        for row, s in summary["rows"].items():
+            by_suite = [" ".join(f"{100 * v:.0f}" for t, v in s["pairs"].items()
+                                 if t.split("/")[0] == suite)
+                        for suite in sim_tasks.VAL_SUITES + sim_tasks.OOD_SUITES]
+            kinds = ", ".join(f"{k} {n}" for k, n in s["failures"].items())
+            lines.append(f"| {row} | {' | '.join(by_suite)} | {kinds} |")
     if summary["claims"]:
         lines += ["", "Paper claims, as measured here:", ""]
         lines += [f"- [{'holds' if ok else 'does not hold'}] {c}: {nums}"

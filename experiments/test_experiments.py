@@ -95,7 +95,9 @@ def test_interval95_wilson_and_student_t():
 
 def test_ablate_results_name_only_the_seeds_finished(tmp_path, monkeypatch):
     """An ablation stopped after seed 0's rows: its files say seed 0, not the seeds asked for."""
-    done = {"episodes_per_seed": 1, "suites": {s: {"success": 0.5} for s in sim_tasks.SUITES}}
+    done = {"episodes_per_seed": 1, "suites": {s: {"success": 0.5, "per_task": {f"{s}/0": 0.5},
+                                                   "failures": {"still held": 1}}
+                                               for s in sim_tasks.SUITES}}
 
     def trained_and_evaluated(cfg, *args, **kw):
         if cfg.seed == 1:
@@ -107,7 +109,9 @@ def test_ablate_results_name_only_the_seeds_finished(tmp_path, monkeypatch):
                      probe_episodes=0, root=tmp_path / "runs", results=tmp_path, log=print)
     summary = json.loads((tmp_path / "ablation.json").read_text())
     assert summary["seeds"] == [0] and summary["row_seeds"] == {"raw": [0], "raw+sub": [0]}
-    assert "| raw | x |  |  | 0 |" in (tmp_path / "ablation.md").read_text()
+    md = (tmp_path / "ablation.md").read_text()
+    assert "| raw | x |  |  | 0 |" in md
+    assert "| raw | 50 | 50 | 50 | 50 | still held 4 |" in md     # per pair, val and test suites
 
 
 def test_ablation_claims_read_the_numbers():
