@@ -42,9 +42,7 @@ import logging
 import math
 import os
 import queue
-import select
 import signal
-import socket
 import struct
 import sys
 import threading
@@ -62,8 +60,10 @@ log = logging.getLogger("piper")
 # 1. Constants
 # =================================================================================================
 PIPER_BITRATE = 1_000_000  # bit/s, classic CAN, 11-bit IDs, DLC always 8
+ARPHRD_CAN, CAN_ERR_BUSOFF = 280, 0x40  # /sys/class/net/<if>/type of CAN; linux/can/error.h
 ID_ESTOP, ID_MODE, ID_GRIPPER, ID_ENABLE = 0x150, 0x151, 0x159, 0x471  # host -> arm
 ID_END_POSE = (0x152, 0x153, 0x154)  # flange target X,Y / Z,RX / RY,RZ
+ID_JOINT_CTRL = (0x155, 0x156, 0x157)  # joint target J1,J2 / J3,J4 / J5,J6 (MOVE J)
 ID_ARM_STATUS, ID_GRIPPER_FB = 0x2A1, 0x2A8  # arm -> host
 ID_END_POSE_FB = (0x2A2, 0x2A3, 0x2A4)  # measured flange pose, the layout of 0x152-0x154
 ID_JOINTS_FB = (0x2A5, 0x2A6, 0x2A7)  # measured J1,J2 / J3,J4 / J5,J6
@@ -75,14 +75,20 @@ FEEDBACK_IDS = {"status": (ID_ARM_STATUS,), "ee_pose": ID_END_POSE_FB, "joints":
                 "drivers": ID_DRIVERS}
 
 CTRL_STANDBY, CTRL_CAN, CTRL_LINKAGE_TEACH_INPUT = 0x00, 0x01, 0x06  # 0x151 B0 / 0x2A1 B0
-MOVE_P = 0x00  # 0x151 B1 / 0x2A1 B2: point to point to an end pose, the only move mode used here
+MOVE_P, MOVE_J = 0x00, 0x01  # 0x151 B1 / 0x2A1 B2: to an end pose / to joint angles
 ARM_NORMAL, ARM_ESTOP = 0x00, 0x01  # 0x2A1 B1
 CTRL_MODE_NAMES = ("standby", "CAN command control", "teach", "Ethernet", "Wi-Fi", "remote",
                    "linkage teach-input (master arm)", "offline trajectory")
 ARM_STATUS_NAMES = ("normal", "emergency stop", "no IK solution", "singularity",
                     "target beyond limit", "joint communication error", "joint brake not released",
                     "collision", "drag-teach over-speed", "joint status error", "other error")
-ENABLED_BIT = 1 << 6  # 0x261-0x266 B5: the driver is enabled
+ENABLED_BIT = 1 << 6  # 0x261-0x266 B5 and 0x2A8 B6: the driver is enabled
+# Fault bits (piper_sdk's feedback classes): 0x2A1 err_code bits 0-5 joint communication error,
+# 8-13 joint angle over limit; 0x261-0x266 and 0x2A8 status bits as named, bit 6 (enabled) aside.
+DRIVER_FAULTS = {0: "voltage low", 1: "motor over-temperature", 2: "over-current",
+                 3: "driver over-temperature", 4: "collision protection", 5: "driver error",
+                 7: "stall protection"}
+GRIPPER_FAULTS = {**{b: DRIVER_FAULTS[b] for b in (0, 1, 2, 3, 5)}, 4: "sensor error"}
 
 M_TO_WIRE, RAD_TO_WIRE, NM_TO_WIRE = 1e6, 180_000.0 / math.pi, 1000.0  # 0.001 mm, deg, N*m
 POSE_SCALES = (M_TO_WIRE,) * 3 + (RAD_TO_WIRE,) * 3  # x y z rx ry rz
@@ -91,6 +97,13 @@ POSE_LIMITS = (1_000_000,) * 3 + (361_000,) * 3  # 1 m, 361 deg
 WIRE_MAX_JOINT, WIRE_MAX_GRIPPER, WIRE_MAX_EFFORT = 360_000, 150_000, 5_000  # 1 turn, 150 mm, 5 N*m
 JOINT_LIMITS_RAD = ((-2.6179, 2.6179), (0.0, 3.14), (-2.967, 0.0),
                     (-1.745, 1.745), (-1.22, 1.22), (-2.09439, 2.09439))  # J1..J6, SDK table
+MAX_JOINT_SPEED = 3.0  # rad/s, the drivers' top speed (SDK: max_joint_spd <= 3000 0.001 rad/s)
+# Modified DH (alpha, a m, theta offset, d m) of piper_sdk's C_PiperForwardKinematics, offset 1:
+# T_i = Rx(alpha) Tx(a) Rz(theta + q_i) Tz(d); all joints 0 (the rest pose) puts the flange at
+# (56.1, 0, 213.3) mm, pitched 85 deg: the wrist 35 mm behind the base axis.
+DH = ((0.0, 0.0, 0.0, 0.123), (-math.pi / 2, 0.0, math.radians(-172.22), 0.0),
+      (0.0, 0.28503, math.radians(-102.78), 0.0), (math.pi / 2, -0.02198, 0.0, 0.25075),
+      (-math.pi / 2, 0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0, 0.091))
 
 GRIPPER_OPEN_M = 0.07  # the standard gripper fully open; the simulator's range is the same
 TOOL_M = 0.145  # flange -> fingertip point along the flange z axis (the SDK demo's gripper)
@@ -104,6 +117,9 @@ WATCHDOG_PERIOD_S = 0.02  # the watchdog checks 50 times a second
 MIN_COMMAND_PERIOD_S = 0.02  # motion commands never closer together than this (50 Hz)
 DRIVER_INFO_TIMEOUT_S = 1.0  # 0x261-0x266 come slower than the rest (~40 Hz)
 FOREIGN_COMMAND_WINDOW_S = 1.0  # refuse to move this long after hearing another commander
+JOINT_RATE_WINDOW_S = 0.05  # joint rates are measured over this window (~10 feedback frames)
+READY_JOINT_PCT = 20  # MOVE J speed percent of `ready`: ~0.6 rad/s, slow enough to stop by hand
+READY_SEED = (0.0, 1.5, -1.5, 0.0, 1.0, 0.0)  # rad: elbow up, gripper down, where IK starts
 
 
 class PiperError(Exception):
@@ -112,6 +128,10 @@ class PiperError(Exception):
 
 class SafetyError(PiperError):
     """A safety check refused a command; the run holds the arm."""
+
+
+class BusError(PiperError):
+    """The CAN bus failed (link down, bus off, adapter gone); the run holds and exits."""
 
 
 # =================================================================================================
@@ -143,14 +163,17 @@ def _pair_frames(ids, values, scales, limits, names: str) -> list[Frame]:
     return [Frame(ids[i], struct.pack(">ii", *raw[2 * i:2 * i + 2])) for i in range(3)]
 
 
-def encode_mode(speed_pct: float) -> Frame:
-    """0x151: CAN control, MOVE P, speed_pct (0..100 %), position-velocity (not MIT), as the SDK.
+def encode_mode(speed_pct: float, move_mode: int = MOVE_P) -> Frame:
+    """0x151: CAN control, MOVE P or MOVE J, speed_pct (0..100 %), position-velocity (not MIT),
+    as the SDK's MotionCtrl_2(0x01, move_mode, speed_pct, 0x00) (B4, B5 residence, mount: 0).
 
-    >>> str(encode_mode(50))
-    '151#0100320000000000'
+    >>> str(encode_mode(50)), str(encode_mode(20, MOVE_J))
+    ('151#0100320000000000', '151#0101140000000000')
     """
     speed = to_wire(speed_pct, 1.0, 100, "speed_pct", low=0)
-    return Frame(ID_MODE, bytes([CTRL_CAN, MOVE_P, speed, 0, 0, 0, 0, 0]))
+    if move_mode not in (MOVE_P, MOVE_J):
+        raise PiperError(f"move mode 0x{move_mode:02X} is not MOVE P (0x00) or MOVE J (0x01)")
+    return Frame(ID_MODE, bytes([CTRL_CAN, move_mode, speed, 0, 0, 0, 0, 0]))
 
 
 def encode_end_pose(pose, ids=ID_END_POSE) -> list[Frame]:
@@ -159,10 +182,16 @@ def encode_end_pose(pose, ids=ID_END_POSE) -> list[Frame]:
     return _pair_frames(ids, pose, POSE_SCALES, POSE_LIMITS, "x y z rx ry rz")
 
 
-def encode_joints(q) -> list[Frame]:
-    """0x2A5-0x2A7: joint feedback J1..J6 (rad), as the simulated arm reports it."""
+def encode_joints(q, ids=ID_JOINTS_FB) -> list[Frame]:
+    """0x2A5-0x2A7: joint feedback J1..J6 (rad), as the test arm reports it; ids=ID_JOINT_CTRL
+    (0x155-0x157, the SDK's JointCtrl) is the MOVE J target, checked against JOINT_LIMITS_RAD."""
+    v = np.asarray(q, dtype=float).reshape(-1)
+    for j, (lo, hi) in enumerate(JOINT_LIMITS_RAD if ids == ID_JOINT_CTRL and v.size == 6 else ()):
+        if not lo <= v[j] <= hi:
+            raise PiperError(f"J{j + 1} target {math.degrees(v[j]):.1f} deg is beyond its limit "
+                             f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
     scales, limits = (RAD_TO_WIRE,) * 6, (WIRE_MAX_JOINT,) * 6
-    return _pair_frames(ID_JOINTS_FB, q, scales, limits, "J1 J2 J3 J4 J5 J6")
+    return _pair_frames(ids, v, scales, limits, "J1 J2 J3 J4 J5 J6")
 
 
 def encode_gripper(width_m: float, effort_nm: float) -> Frame:
@@ -267,33 +296,16 @@ def decode(frame: Frame):
 
 
 # =================================================================================================
-# 3. Transports: SocketCAN, slcan serial, python-can (optional), in-memory
+# 3. Transports: python-can (the arm), in memory (tests, dry runs)
 # =================================================================================================
 # A transport has .name, send(frame), close() and recv(timeout_s) -> (frame, arrival time in
-# time.monotonic() s) or None. The arrival time comes from the kernel or the read, not from when
-# the reader got round to it, so a backlog behind a busy policy never passes for fresh feedback.
+# time.monotonic() s) or None. The arrival time is the message's own (the kernel's, on SocketCAN),
+# not when the reader got round to it, so a backlog behind a busy policy never passes for fresh.
 
 def _wall_to_monotonic(t_wall: float) -> float:
-    now_wall, now = time.time(), time.monotonic()
-    return now - (now_wall - t_wall) if 0 <= now_wall - t_wall < 1.0 else now  # odd clock: "now"
-
-
-# --- SocketCAN (Linux kernel CAN, standard library only)
-_CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: u32 can_id, u8 dlc, 3 pad, 8 data bytes
-CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
-ARPHRD_CAN, SIOCGSTAMP = 280, 0x8906  # /sys/class/net/<if>/type of CAN; ioctl: kernel rx time
-
-
-def pack_socketcan(frame: Frame) -> bytes:
-    return _CAN_FRAME.pack(frame.can_id, len(frame.data), bytes(frame.data).ljust(8, b"\x00"))
-
-
-def unpack_socketcan(raw: bytes) -> Frame | None:
-    """16-byte struct can_frame -> Frame; None for error and remote frames."""
-    can_id, dlc, data = _CAN_FRAME.unpack(raw[:_CAN_FRAME.size])
-    if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG):
-        return None
-    return Frame(can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF), data[:dlc])
+    """A message's wall-clock stamp -> time.monotonic(); an old frame keeps its age, however old,
+    and one stamped in the future (another clock) counts as arriving now."""
+    return time.monotonic() - max(0.0, time.time() - t_wall)
 
 
 def check_can_interface(channel: str, sysfs_net: str = "/sys/class/net") -> None:
@@ -309,152 +321,60 @@ def check_can_interface(channel: str, sysfs_net: str = "/sys/class/net") -> None
         raise PiperError(f"CAN interface {channel!r} is down: {up}")
 
 
-class SocketCANBus:
-    """SocketCAN through socket.AF_CAN (Linux). Several programs may open one interface at once."""
-
-    def __init__(self, channel: str = "can0"):
-        self.name = f"SocketCAN {channel}"
-        check_can_interface(channel)
-        self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        self._sock.bind((channel,))
-
-    def send(self, frame: Frame) -> None:
-        try:
-            self._sock.send(pack_socketcan(frame))
-        except OSError as e:
-            if e.errno == errno.ENOBUFS:  # the TX queue fills when no node acknowledges our frames
-                raise PiperError(f"{self.name}: transmit queue full, nobody acknowledges: check "
-                                 "the arm's power, CAN-H/CAN-L wiring and bitrate") from e
-            raise
-
-    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
-        import fcntl  # Unix only, like SocketCAN
-
-        if not select.select([self._sock], [], [], max(0.0, timeout_s))[0]:
-            return None
-        frame = unpack_socketcan(self._sock.recv(_CAN_FRAME.size))
-        timeval = fcntl.ioctl(self._sock, SIOCGSTAMP, bytes(struct.calcsize("@ll")))
-        sec, usec = struct.unpack("@ll", timeval)  # struct timeval: two C longs
-        return (frame, _wall_to_monotonic(sec + usec * 1e-6)) if frame else None
-
-    def close(self) -> None:
-        self._sock.close()
-
-
-# --- slcan: a USB serial adapter speaking the Lawicel ASCII protocol (e.g. a CANable). A raw tty
-# with termios, not pyserial: the standard library does it in a few lines and adds no dependency.
-def format_slcan(frame: Frame) -> bytes:
-    """Frame -> b't' + 3 hex ID + DLC + hex data + CR, e.g. b't47180702000000000000\\r'."""
-    return f"t{frame.can_id:03X}{len(frame.data)}{bytes(frame.data).hex().upper()}\r".encode()
-
-
-def parse_slcan(line: bytes) -> Frame | None:
-    """One slcan line (no CR) -> Frame; None for acks, remote frames and replies; PiperError if
-    garbled. Characters after the data (the optional timestamp) are ignored."""
-    line = line.strip(b"\x07\n ")
-    if line[:1] not in (b"t", b"T"):
-        return None
-    n = 3 if line[:1] == b"t" else 8  # T: a 29-bit ID
-    try:
-        can_id, dlc = int(line[1:1 + n], 16), int(line[1 + n:2 + n], 16)
-        hexdata = line[2 + n:2 + n + 2 * dlc].decode("ascii")
-        if dlc > 8 or len(hexdata) != 2 * dlc:
-            raise ValueError("length")
-        return Frame(can_id, bytes.fromhex(hexdata))
-    except ValueError as e:
-        raise PiperError(f"malformed slcan line {line!r}") from e
-
-
-class SlcanBus:
-    """An slcan adapter at 1 Mbit/s, locked (flock) so that no second program shares it: while
-    `run` holds the port, stop the run itself (Ctrl-C, kill -INT)."""
-
-    def __init__(self, port: str = "/dev/ttyACM0", open_delay_s: float = 2.0):
-        import fcntl
-        import termios
-        import tty
-        self.name, self.bad_lines, self._buf, self._buf_t = f"slcan {port}", 0, b"", 0.0
-        busy = (f"serial port {port} is busy: another program holds it (a running `piper.py run`, "
-                f"the piper_sdk, slcand, ModemManager); find it with `fuser -v {port}`")
-        try:  # O_NONBLOCK so open() cannot hang on modem lines; blocking again below
-            self._fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        except OSError as e:
-            raise PiperError(f"no serial port {port} ({e.strerror}): see `ls /dev/ttyACM*`") from e
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as pyserial's exclusive=True
-            tty.setraw(self._fd)
-        except (OSError, termios.error) as e:
-            os.close(self._fd)
-            raise PiperError(busy if isinstance(e, BlockingIOError) else
-                             f"{port} is not a serial port ({e})") from e
-        os.set_blocking(self._fd, True)
-        time.sleep(open_delay_s)  # as python-can: some adapters reset when the port opens
-        self._write(b"\r\r\rC\rS8\rO\r")  # flush, close, S8 = 1 Mbit/s, open
-
-    def _write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view):]
-
-    def send(self, frame: Frame) -> None:
-        self._write(format_slcan(frame))
-
-    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            while b"\r" in self._buf:
-                line, self._buf = self._buf.split(b"\r", 1)
-                try:
-                    frame = parse_slcan(line)
-                except PiperError:
-                    self.bad_lines += 1
-                    continue
-                if frame is not None:
-                    return frame, self._buf_t  # when the read that completed this line returned
-            remaining = deadline - time.monotonic()
-            if remaining <= 0 or not select.select([self._fd], [], [], remaining)[0]:
-                return None
-            data = os.read(self._fd, 4096).replace(b"\x07", b"\r")  # BEL: the adapter's "error"
-            self._buf, self._buf_t = self._buf[-4096:] + data, time.monotonic()  # no endless line
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self._write(b"C\r")
-            os.close(self._fd)
-
-
-# --- python-can (optional, e.g. for a PEAK or Kvaser adapter)
 class PythonCanBus:
-    """Any python-can interface, e.g. PythonCanBus("pcan", "PCAN_USBBUS1")."""
+    """Any python-can interface at 1 Mbit/s: socketcan can0, slcan /dev/ttyACM0, pcan
+    PCAN_USBBUS1, kvaser 0, ... A failing bus raises BusError, whatever python-can raised."""
 
-    def __init__(self, interface: str, channel: str):
-        self.name = f"python-can {interface}:{channel}"
+    def __init__(self, interface: str = "socketcan", channel: str = "can0"):
+        self.name, self.channel = f"{interface} {channel}", channel
         try:
             import can
         except ImportError as e:
-            raise PiperError("python-can is not installed (`pip install python-can`); --can and "
-                             "--slcan need nothing extra") from e
+            extra = " pyserial" if interface == "slcan" else ""
+            raise PiperError(f"python-can is not installed: `pip install python-can{extra}`") from e
+        if interface == "socketcan":
+            check_can_interface(channel)
         self._can = can
         try:
             self._bus = can.Bus(interface=interface, channel=channel, bitrate=PIPER_BITRATE)
-        except Exception as e:  # python-can raises many types here (CanError, OSError, ...)
-            raise PiperError(f"python-can could not open {interface}:{channel}: {e}") from e
+        except (can.CanError, OSError, ValueError, ImportError) as e:  # ImportError: pyserial
+            raise PiperError(f"python-can cannot open {self.name}: {e}") from e
+
+    def _error(self, e: Exception) -> BusError:
+        code = getattr(e, "error_code", None) or getattr(e, "errno", None)
+        hint = (f"the link is down, `sudo ip link set {self.channel} up type can bitrate "
+                f"{PIPER_BITRATE}`" if code == errno.ENETDOWN else "check the power and wiring")
+        return BusError(f"{self.name}: {e}: {hint}")
 
     def send(self, frame: Frame) -> None:
-        self._bus.send(self._can.Message(arbitration_id=frame.can_id, data=bytes(frame.data),
-                                         is_extended_id=False))
+        msg = self._can.Message(arbitration_id=frame.can_id, data=bytes(frame.data),
+                                is_extended_id=False)
+        try:
+            self._bus.send(msg, timeout=0.05)  # a full queue: nobody acknowledges our frames
+        except (self._can.CanError, OSError) as e:
+            raise self._error(e) from e
 
     def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
-        msg = self._bus.recv(timeout_s)
-        if msg is None or msg.is_error_frame or msg.is_remote_frame:
+        try:
+            msg = self._bus.recv(timeout_s)
+        except (self._can.CanError, OSError) as e:
+            raise self._error(e) from e
+        if msg is None:
+            if self._bus.state == self._can.BusState.ERROR:  # bus off, where the adapter says so
+                raise BusError(f"{self.name}: bus off: check the wiring, termination and bitrate")
+            return None
+        if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
+            raise BusError(f"{self.name}: bus off (error frame): check the wiring, termination "
+                           "and bitrate")
+        if msg.is_error_frame or msg.is_remote_frame:
             return None
         return Frame(msg.arbitration_id, bytes(msg.data)), _wall_to_monotonic(msg.timestamp)
 
     def close(self) -> None:
-        self._bus.shutdown()
+        with contextlib.suppress(Exception):  # closing a bus that failed must not hide why
+            self._bus.shutdown()
 
-
-# --- In memory (tests, the simulated arm)
+# --- In memory (tests, dry runs)
 class MemoryBus:
     """In-memory CAN: a frame one port sends reaches every other port (not itself); `log` keeps
     the last frames as (monotonic time, sender name, frame)."""
@@ -553,107 +473,46 @@ def wrist_radius(tip_pose_b, tool_m: float) -> float:
     return float(math.hypot(wrist[0], wrist[1]))
 
 
-# =================================================================================================
-# 5. A simulated PIPER, no kinematics: the truths a real arm would tell where the guards need them
-# =================================================================================================
-SIM_JOINTS = (0.0, 1.2, -1.0, 0.0, 0.6, 0.0)  # rad, J2..J6 as reported (J1 follows the wrist)
-SIM_MAX_STEP = np.array([1.0] * 3 + [4.0] * 3)  # m/s, rad/s: how fast the simulated flange moves
+def tool_tilt(pose_b) -> float:
+    """Angle (rad) between the flange's tool axis (+z) and straight down: 0 with the gripper down."""
+    return float(math.acos(np.clip(-euler_to_matrix(*np.asarray(pose_b)[3:6])[2, 2], -1.0, 1.0)))
 
 
-class SimPiper:
-    """A simulated PIPER on a MemoryBus port, feedback at ~200 Hz. Its flange echoes the last
-    complete 0x152-0x154 target, SIM_MAX_STEP at most, settling sag_m low (a steady tracking
-    error); J1 reads the wrist's azimuth atan2(y, x), so it jumps when the wrist crosses the base
-    axis, as the real IK's does; lowest_tip_z is the lowest the fingertip has been. Drivers report
-    enabled enable_delay_s after 0x471; 0x151 is taken unless ignore_mode; 0x150 01 stops it.
-    Faults to set: arm_status, teach_input (deaf to commands), mute (no feedback), q[1:]."""
+def forward_kinematics(q) -> np.ndarray:
+    """(6,) joints J1..J6 rad -> (6,) flange pose, base frame (m, rad), by the SDK's DH."""
+    t = np.eye(4)
+    for (alpha, a, theta, d), qi in zip(DH, np.asarray(q, dtype=float)):
+        ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta + qi), math.sin(theta + qi)
+        t = t @ np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d],
+                          [st * sa, ct * sa, ca, ca * d], [0, 0, 0, 1]])
+    return np.r_[t[:3, 3], matrix_to_euler(t[:3, :3])]
 
-    def __init__(self, port: MemoryPort, pose=None, enable_delay_s: float = 0.02,
-                 sag_m: float = 0.0):
-        self.port, self.enable_delay_s, self.sag_m = port, enable_delay_s, sag_m
-        ready = world_to_base([*SIM_HOME_W, 0, 0, 0], math.pi / 2, np.array([0.35, 0.0, 0.0]))
-        self.pose = tip_to_flange(ready, TOOL_M) if pose is None else np.array(pose, dtype=float)
-        self.q = np.r_[self._j1(), SIM_JOINTS[1:]]  # (6,) rad
-        self.target = self.enable_at = None  # (6,) commanded flange pose; when drivers enable
-        self.enabled = self.teach_input = self.mute = self.ignore_mode = False
-        self.ctrl_mode, self.move_mode, self.arm_status = CTRL_STANDBY, MOVE_P, ARM_NORMAL
-        self.gripper_m, self.lowest_tip_z, self.max_j1_step = 0.0, math.inf, 0.0
-        self._parts: dict[int, tuple[int, int]] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="sim-piper", daemon=True)
 
-    def start(self) -> SimPiper:
-        self._thread.start()
-        return self
+def _pose_error(goal, pose) -> np.ndarray:
+    """(6,) from pose to goal: xyz (m) and the rotation vector (rad), base frame."""
+    r = euler_to_matrix(*goal[3:]) @ euler_to_matrix(*pose[3:]).T
+    angle = math.acos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    scale = 0.5 if angle < 1e-6 else angle / (2 * math.sin(angle))
+    return np.r_[np.subtract(goal[:3], pose[:3]), axis * scale]
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.port.close()
 
-    def _j1(self) -> float:  # the wrist's azimuth: flips by pi when it crosses the base axis
-        wrist = tip_to_flange(self.pose, WRIST_TO_FLANGE_M)
-        return math.atan2(wrist[1], wrist[0])
-
-    def _loop(self) -> None:
-        tick, last = 0, time.monotonic()
-        while not self._stop.wait(0.005):
-            while (got := self.port.recv(0)) is not None:
-                self._handle(*got[0])
-            now = time.monotonic()
-            self._step(now - last)
-            for frame in () if self.mute else self._feedback(drivers=tick % 5 == 0):
-                self.port.send(frame)
-            tick, last = tick + 1, now
-
-    def _handle(self, cid: int, d: bytes) -> None:
-        if self.teach_input:
-            return
-        if cid == ID_ENABLE and d[1] == 0x02 and not self.enabled and self.enable_at is None:
-            self.enable_at = time.monotonic() + self.enable_delay_s
-        elif cid == ID_MODE and d[0] == CTRL_CAN and self.enabled and not self.ignore_mode:
-            self.ctrl_mode, self.move_mode = CTRL_CAN, d[1]
-        elif cid == ID_ESTOP and d[0] == 0x01:
-            self.arm_status, self.target = ARM_ESTOP, None
-        elif cid in ID_END_POSE:  # a target counts once all three frames arrived, 0x154 last
-            self._parts[cid] = struct.unpack(">ii", d)
-            if cid == ID_END_POSE[2] and len(self._parts) == 3:
-                self.target = np.array([self._parts[i] for i in ID_END_POSE]).ravel() / POSE_SCALES
-            if cid == ID_END_POSE[2]:
-                self._parts.clear()
-        elif cid == ID_GRIPPER:
-            width = struct.unpack(">i", d[:4])[0] / M_TO_WIRE
-            self.gripper_m = min(max(width, 0.0), GRIPPER_OPEN_M)
-
-    def _step(self, dt: float) -> None:
-        if self.enable_at is not None and time.monotonic() >= self.enable_at:
-            self.enabled, self.enable_at = True, None
-        if (self.enabled and self.ctrl_mode == CTRL_CAN and self.arm_status == ARM_NORMAL
-                and self.target is not None):
-            goal = self.target - [0, 0, self.sag_m, 0, 0, 0]
-            err = np.r_[goal[:3] - self.pose[:3], wrap_angle(goal[3:] - self.pose[3:])]
-            self.pose = self.pose + np.clip(err, -SIM_MAX_STEP * dt, SIM_MAX_STEP * dt)
-            self.pose[3:] = wrap_angle(self.pose[3:])
-        self.lowest_tip_z = min(self.lowest_tip_z, float(tip_to_flange(self.pose, -TOOL_M)[2]))
-        j1 = self._j1()
-        self.max_j1_step = max(self.max_j1_step, abs(float(wrap_angle(j1 - self.q[0]))))
-        self.q[0] = j1
-
-    def _feedback(self, drivers: bool) -> list[Frame]:
-        """0x2A1, 0x2A2-0x2A7, 0x2A8 and, if drivers, 0x261-0x266 (24.0 V, 30 C, 28 C, 0 A)."""
-        ctrl = CTRL_LINKAGE_TEACH_INPUT if self.teach_input else self.ctrl_mode
-        moving = (self.target is not None
-                  and np.abs(self.target[:3] - self.pose[:3]).max() > self.sag_m + 1e-4)
-        status = struct.pack(">6BH", ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, 0)
-        gripper = struct.pack(">ihBx", round(self.gripper_m * M_TO_WIRE), 0, 0)
-        driver = struct.pack(">HhbBH", 240, 30, 28, ENABLED_BIT if self.enabled else 0, 0)
-        return [Frame(ID_ARM_STATUS, status), *encode_end_pose(self.pose, ID_END_POSE_FB),
-                *encode_joints(self.q), Frame(ID_GRIPPER_FB, gripper),
-                *(Frame(i, driver) for i in (ID_DRIVERS if drivers else ()))]
+def inverse_kinematics(flange_b, seed, iterations: int = 50) -> tuple[np.ndarray, float]:
+    """(6,) flange pose (base) -> (joints rad, residual m + rad) by damped least squares from
+    seed, on the numerical Jacobian of forward_kinematics; the caller checks the limits."""
+    q = np.array(seed, dtype=float)
+    for _ in range(iterations):
+        err = _pose_error(flange_b, forward_kinematics(q))
+        if np.abs(err).max() < 1e-7:
+            break
+        jac = np.stack([_pose_error(forward_kinematics(q + dq), forward_kinematics(q)) / 1e-6
+                        for dq in np.eye(6) * 1e-6], axis=1)  # (6, 6)
+        q += np.linalg.solve(jac.T @ jac + 1e-4 * np.eye(6), jac.T @ err)
+    return q, float(np.abs(_pose_error(flange_b, forward_kinematics(q))).max())
 
 
 # =================================================================================================
-# 6. Safety limits and PiperArm
+# 5. Safety limits and PiperArm
 # =================================================================================================
 @dataclass
 class SafetyLimits:
@@ -664,7 +523,9 @@ class SafetyLimits:
     keepout_m: float = 0.12  # the wrist centre stays this far from the base z axis (IK flips J1), m
     max_lead_m: float = 0.03  # a target at most this far from the measured fingertip, m
     max_lead_rad: float = 0.2  # and each angle at most this far from the measured one, rad
-    joint_jump_rad: float = 0.3  # hold when a joint's feedback changes more than this at once
+    max_tilt_rad: float = math.radians(30)  # the tool axis stays this close to straight down
+    max_joint_rate: float = 2.0  # rad/s over JOINT_RATE_WINDOW_S: faster means an IK flip, hold
+    joint_margin_rad: float = math.radians(3)  # Cartesian moves hold this close to a joint limit
     gripper_effort_nm: float = 1.0  # effort limit (0..5 N*m) sent with each gripper command
     feedback_timeout_s: float = 0.25  # feedback older than this is stale (as the SDK's ~0.25 s)
     policy_timeout_s: float = 1.0  # once moving, no new command for this long: the watchdog holds
@@ -674,31 +535,60 @@ class SafetyLimits:
         if len(self.box_min_m) != 3 or any(a >= b for a, b in zip(self.box_min_m, self.box_max_m)):
             raise PiperError(f"workspace box is empty: min {self.box_min_m} must be below max "
                              f"{self.box_max_m}")
-        for name in ("max_lead_m", "max_lead_rad", "joint_jump_rad", "feedback_timeout_s",
-                     "policy_timeout_s", "tool_m", "keepout_m"):
+        for name in ("max_lead_m", "max_lead_rad", "max_tilt_rad", "max_joint_rate",
+                     "feedback_timeout_s", "policy_timeout_s", "tool_m", "keepout_m"):
             if not getattr(self, name) >= (0 if name in ("tool_m", "keepout_m") else 1e-9):
                 raise PiperError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 <= self.gripper_effort_nm <= 5:
             raise PiperError(f"gripper effort must be in [0, 5] N*m, got {self.gripper_effort_nm}")
 
 
+def joint_rate_bound(speed_m_s: float, rot_rad_s: float, keepout_m: float) -> float:
+    """rad/s no joint needs while the fingertip moves at speed_m_s (and turns at rot_rad_s) with
+    the wrist outside the keep-out (J1: v / r), x1.5; never below what `ready`'s MOVE J uses."""
+    need = speed_m_s / max(keepout_m, 0.1) + rot_rad_s
+    return 1.5 * max(need, MAX_JOINT_SPEED * READY_JOINT_PCT / 100)
+
+
+def _tool_ok(pose_b, limits: SafetyLimits) -> bool:
+    """The tool axis within max_tilt of straight down, and the flange in the box (its top raised
+    by tool_m: with the gripper down the flange rides that far above a fingertip at the top)."""
+    flange = tip_to_flange(pose_b, limits.tool_m)[:3]
+    top = np.add(limits.box_max_m, (0, 0, limits.tool_m))
+    in_box = np.all(flange >= limits.box_min_m) and np.all(flange <= top)
+    return bool(tool_tilt(pose_b) <= limits.max_tilt_rad + 1e-9 and in_box)
+
+
 def limit_target(target, measured, previous, limits: SafetyLimits) -> tuple[np.ndarray, list[str]]:
     """(6,) fingertip pose target (base frame) -> (target to send, notes on what changed). In order:
-    at most max_lead from the measured fingertip pose, inside the box; a target whose wrist centre
-    enters the keep-out is replaced by the previous target, if that is still within max_lead
-    (else SafetyError: the arm holds rather than cross the base axis)."""
+    into the box, then at most max_lead from the measured fingertip (SafetyError if the measured
+    one lies further than that outside the box); each angle at most max_lead_rad from the
+    measured one; a tilt beyond max_tilt or a flange outside the box keeps the measured angles;
+    a target whose wrist centre enters the keep-out is replaced by the previous target, if that
+    is still within max_lead (else SafetyError: the arm holds rather than cross the base axis)."""
     t, m = np.array(target, dtype=float), np.asarray(measured, dtype=float)
-    notes, step, dang = [], t[:3] - m[:3], wrap_angle(t[3:] - m[3:])
+    notes, xyz = [], np.clip(t[:3], limits.box_min_m, limits.box_max_m)
+    if not np.array_equal(xyz, t[:3]):
+        notes.append(f"fingertip {np.round(t[:3], 3).tolist()} m outside the box")
+    step = xyz - m[:3]
     if np.linalg.norm(step) > limits.max_lead_m:
         notes.append(f"lead {np.linalg.norm(step):.3f} m > max_lead {limits.max_lead_m}")
-        t[:3] = m[:3] + step * (limits.max_lead_m / np.linalg.norm(step))
+        xyz = m[:3] + step * (limits.max_lead_m / np.linalg.norm(step))
+    t[:3] = np.clip(xyz, limits.box_min_m, limits.box_max_m)  # a tip just outside comes back in
+    if np.linalg.norm(t[:3] - m[:3]) > limits.max_lead_m + 1e-9:
+        raise SafetyError(f"the fingertip {np.round(m[:3], 3).tolist()} m is more than max_lead "
+                          "outside the box: run `python piper.py ready`")
+    dang = wrap_angle(t[3:] - m[3:])
     if np.abs(dang).max() > limits.max_lead_rad:
         notes.append(f"angle lead {np.abs(dang).max():.2f} rad > max_lead {limits.max_lead_rad}")
         t[3:] = wrap_angle(m[3:] + np.clip(dang, -limits.max_lead_rad, limits.max_lead_rad))
-    xyz = np.clip(t[:3], limits.box_min_m, limits.box_max_m)
-    if not np.array_equal(xyz, t[:3]):
-        notes.append(f"fingertip {np.round(t[:3], 3).tolist()} m outside the box")
-        t[:3] = xyz
+    if not _tool_ok(t, limits):
+        notes.append(f"tool {math.degrees(tool_tilt(t)):.0f} deg from vertical or flange outside "
+                     "the box: measured angles kept")
+        t[3:] = m[3:]
+        if not _tool_ok(t, limits):
+            raise SafetyError("the flange would leave the box or the tool tilt beyond "
+                              f"{math.degrees(limits.max_tilt_rad):.0f} deg (--max-tilt-deg)")
     if wrist_radius(t, limits.tool_m) >= limits.keepout_m:
         return t, notes
     p = None if previous is None else np.asarray(previous, dtype=float)
@@ -718,7 +608,8 @@ class PiperState:
     gripper: GripperFeedback | None = None  # last 0x2A8
     drivers: list = field(default_factory=lambda: [None] * 6)  # last MotorLowSpeed per motor
     arrived: dict = field(default_factory=dict)  # CAN ID (or "foreign": a commander's) -> time
-    joint_jump: str = ""  # set by the reader when a joint's feedback jumped; the arm then holds
+    joint_history: deque = field(default_factory=lambda: deque(maxlen=100))  # (t, (6,) joints)
+    bus_error: str = ""  # set by the reader when the bus failed; the arm then holds
     counts: Counter = field(default_factory=Counter)  # frames, decoded, malformed, unknown, foreign
 
     def ages(self, now: float) -> dict[str, float]:
@@ -728,6 +619,45 @@ class PiperState:
 
     def drivers_enabled(self) -> bool:
         return all(m is not None and m.status_bits & ENABLED_BIT for m in self.drivers)
+
+
+def _bits(bits: int, names: dict) -> str:
+    return ", ".join(name for bit, name in names.items() if bits >> bit & 1)
+
+
+def fault(st: PiperState) -> str:
+    """'' or the fault the latest feedback reports: the arm's status and error bits (joint
+    communication, joint over limit), a driver's status bits, the gripper's."""
+    s = st.status
+    if s.arm_status != ARM_NORMAL or s.err_code & 0x3F3F:
+        return f"the arm reports {s.describe()}"
+    for m in st.drivers:
+        if m is not None and _bits(m.status_bits, DRIVER_FAULTS):
+            return f"J{m.motor}'s driver reports {_bits(m.status_bits, DRIVER_FAULTS)}"
+    if st.gripper and _bits(st.gripper.status_bits, GRIPPER_FAULTS):
+        return f"the gripper reports {_bits(st.gripper.status_bits, GRIPPER_FAULTS)}"
+    return ""
+
+
+def joint_trouble(st: PiperState, limits: SafetyLimits, near_limits: bool) -> str:
+    """'' or why the joints say hold: one turning faster than max_joint_rate over the last
+    JOINT_RATE_WINDOW_S (an IK flip begins), or, if near_limits, one within joint_margin of a
+    limit (J2 and J3 rest at theirs: a MOVE J from the rest pose skips that)."""
+    hist = st.joint_history
+    old = [(t, q) for t, q in hist if hist and t <= hist[-1][0] - JOINT_RATE_WINDOW_S]
+    if old:
+        (t0, q0), (t1, q1) = old[-1], hist[-1]
+        rate = np.abs(q1 - q0) / (t1 - t0)
+        j = int(np.argmax(rate))
+        if rate[j] > limits.max_joint_rate:
+            return (f"J{j + 1} turns at {rate[j]:.2f} rad/s, more than the {limits.max_joint_rate:.2f}"
+                    " rad/s the commanded motion can need (the IK flipping J1?)")
+    for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
+        margin = limits.joint_margin_rad if near_limits else -0.02  # 0.02 rad of feedback noise
+        if not lo + margin <= q <= hi - margin:
+            return (f"J{j + 1} reads {math.degrees(q):.1f} deg, at or beyond its limit "
+                    f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
+    return ""
 
 
 @contextlib.contextmanager
@@ -750,7 +680,9 @@ def _ctrl_c_deferred():
 
 class PiperArm:
     """A PIPER behind a transport, safety on: connect() starts the reader and the watchdog;
-    enable(); enter_can_control() (confirmed from 0x2A1); move_to_pose() each step; stop() holds."""
+    enable(); enter_can_control() (confirmed from 0x2A1); move_to_pose() or move_joints() each
+    step; stop() holds. A dry run sends nothing and, with no arm answering, takes every target
+    as reached from the rest pose on, so the loop can be tried without an arm."""
 
     def __init__(self, transport, limits: SafetyLimits | None = None, dry_run: bool = False,
                  echo=print):
@@ -761,6 +693,7 @@ class PiperArm:
         self._state, self._state_lock = PiperState(), threading.Lock()
         self._send_lock = threading.RLock()  # one frame group at a time (main thread vs watchdog)
         self._speed_pct, self._target, self._last_command_t = 0, None, -math.inf
+        self._move_mode, self.assumed = MOVE_P, False  # mode of the last move; no arm (dry run)
         self._stop, self._threads = threading.Event(), []
 
     def state(self) -> PiperState:
@@ -775,8 +708,11 @@ class PiperArm:
         while not self._stop.is_set():
             try:
                 got = self.transport.recv(READ_POLL_S)
-            except Exception as e:  # a pulled adapter: say so, keep trying; staleness trips
-                log.warning("piper: %s: %s", self.transport.name, e)
+            except Exception as e:  # a failed bus holds the arm; keep trying, say it once
+                with self._state_lock:
+                    first, self._state.bus_error = not self._state.bus_error, str(e)
+                if first:
+                    log.warning("piper: %s", e)
                 self._stop.wait(READ_POLL_S)
                 continue
             if got is not None:
@@ -797,27 +733,23 @@ class PiperArm:
                 st.counts["malformed"] += 1
                 return
             st.counts["decoded" if msg else "unknown"] += 1
-            previous_t = st.arrived.get(frame.can_id, -math.inf)
             if msg is not None:
                 st.arrived[frame.can_id] = t
             if isinstance(msg, ArmStatus):
                 st.status = msg
             elif isinstance(msg, Part):
                 values = st.ee_pose if msg.kind == "ee_pose" else st.joints
-                jump = np.abs(wrap_angle(np.subtract(msg.values, values[msg.first:msg.first + 2])))
-                # a jump across a gap shorter than the staleness limit still counts
-                if (msg.kind == "joints" and t - previous_t <= self.limits.feedback_timeout_s
-                        and jump.max() > self.limits.joint_jump_rad and not st.joint_jump):
-                    st.joint_jump = (f"J{msg.first + 1}/J{msg.first + 2} feedback jumped "
-                                     f"{jump.max():.2f} rad")
                 values[msg.first:msg.first + 2] = msg.values
+                if msg.kind == "joints" and msg.first == 4:  # 0x2A7 ends a joint group
+                    st.joint_history.append((t, st.joints.copy()))
             elif isinstance(msg, GripperFeedback):
                 st.gripper = msg
             elif msg is not None:
                 st.drivers[msg.motor - 1] = msg
 
     def connect(self, timeout_s: float = 2.0) -> PiperState:
-        """Start the reader and watchdog threads; wait for status, pose and joint feedback."""
+        """Start the reader and watchdog threads; wait for status, pose and joint feedback (a
+        dry run with no arm answering starts from the rest pose instead)."""
         for target in (self._reader, self._watchdog) if not self._threads else ():
             self._threads.append(threading.Thread(target=target, daemon=True))
             self._threads[-1].start()
@@ -829,10 +761,32 @@ class PiperArm:
             if not missing:
                 return st
             time.sleep(0.005)
+        if self.dry_run:
+            self.assumed = True
+            self._assume([encode_mode(0), *encode_joints(np.zeros(6), ID_JOINT_CTRL)])
+            self._echo("dry run, no arm answering: it is assumed at rest and at every target")
+            return self.state()
         raise PiperError(f"no {', '.join(missing)} feedback on {self.transport.name} within "
                          f"{timeout_s} s ({st.counts['frames']} frames): check the arm's power, "
                          "the CAN-H/CAN-L wiring and the bitrate (1000000); a teach-input arm or "
                          "a 0x470 ID offset: `cansend can0 470#FC00000000000000`")
+
+    def _assume(self, frames: list[Frame]) -> None:
+        """Dry run with no arm: feed each frame group back as if the arm were there at once (the
+        target frames share their feedback's layout)."""
+        now = time.monotonic()
+        relabel = dict(zip(ID_END_POSE + ID_JOINT_CTRL, ID_END_POSE_FB + ID_JOINTS_FB))
+        for f in frames:
+            if f.can_id == ID_MODE:
+                self._ingest(Frame(ID_ARM_STATUS, bytes([*f.data[:1], 0, *f.data[1:2]]) + bytes(5)),
+                             now)
+            elif f.can_id in relabel:
+                self._ingest(Frame(relabel[f.can_id], f.data), now)
+        q, joint_move = self.state().joints, any(f.can_id in ID_JOINT_CTRL for f in frames)
+        driver = struct.pack(">HhbBH", 240, 30, 30, ENABLED_BIT, 0)  # 24 V, 30 C, enabled
+        for f in [*encode_joints(q), *(encode_end_pose(forward_kinematics(q), ID_END_POSE_FB)
+                                       if joint_move else ()), *(Frame(i, driver) for i in ID_DRIVERS)]:
+            self._ingest(f, now)
 
     def _send_group(self, frames: list[Frame]) -> None:
         """Send frames back to back: no other group in between, no Ctrl-C in the middle."""
@@ -842,29 +796,31 @@ class PiperArm:
                     self._echo(f"dry-run  {frame}")
                 else:
                     self.transport.send(frame)
+            if self.assumed:
+                self._assume(frames)
 
-    def _check_ready(self) -> PiperState:
-        """SafetyError unless it is safe to command the arm now; returns the state checked."""
+    def _check_ready(self, near_limits: bool = True) -> PiperState:
+        """SafetyError unless it is safe to command the arm now; returns the state checked.
+        near_limits=False (a MOVE J from the rest pose) allows joints at their limits."""
         if self.hold_reason:
             raise SafetyError(f"holding ({self.hold_reason})")
         st, now = self.state(), time.monotonic()
         ages, s = st.ages(now), st.status
+        if st.bus_error:
+            raise SafetyError(st.bus_error)
         for key in ("status", "ee_pose", "joints"):
             if ages[key] > self.limits.feedback_timeout_s:
                 raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s): check the cable")
-        if st.joint_jump:
-            raise SafetyError(st.joint_jump + " (the IK flipped near the base axis?)")
-        for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
-            if not lo - 0.02 <= q <= hi + 0.02:  # 0.02 rad of noise: J2 and J3 rest at their limit
-                raise SafetyError(f"J{j + 1} reads {math.degrees(q):.1f} deg, beyond its limit "
-                                  f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
+        trouble = joint_trouble(st, self.limits, near_limits and not self.assumed)
+        if trouble and not (self.assumed and "turns" in trouble):  # assumed joints jump
+            raise SafetyError(trouble)
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
             raise SafetyError(f"the arm is under {_name(CTRL_MODE_NAMES, s.ctrl_mode)} control, "
                               "deaf to CAN (teach-input: `cansend can0 470#FC00000000000000`)")
         if now - st.arrived.get("foreign", -math.inf) < FOREIGN_COMMAND_WINDOW_S:
             raise SafetyError("another node sends motion commands on this bus: stop it")
-        if s.arm_status != ARM_NORMAL or s.err_code & 0x3F:
-            raise SafetyError(f"the arm reports {s.describe()} (README: Stopping)")
+        if fault(st):
+            raise SafetyError(f"{fault(st)} (README: Stopping)")
         drivers_on = ages["drivers"] <= DRIVER_INFO_TIMEOUT_S and st.drivers_enabled()
         if not (drivers_on or self.dry_run):
             raise SafetyError("the drivers are not all reported enabled: enable() first")
@@ -890,27 +846,35 @@ class PiperArm:
             raise PiperError(f"the drivers did not report enabled within {timeout_s} s: check the "
                              "stop button, the 24 V supply and `python piper.py status`")
 
-    def enter_can_control(self, speed_pct: float = 30.0, timeout_s: float = 1.0) -> None:
-        """0x151 CAN control in MOVE P, re-sent every 50 ms until 0x2A1 confirms both."""
+    def enter_can_control(self, speed_pct: float = 30.0, timeout_s: float = 1.0,
+                          move_mode: int = MOVE_P) -> None:
+        """0x151 CAN control in MOVE P (or MOVE J), re-sent every 50 ms until 0x2A1 confirms."""
         def done(st, t0):
             mode = (st.status.ctrl_mode, st.status.mode_feed)
-            return st.ages(t0)["status"] < 0 and mode == (CTRL_CAN, MOVE_P)
-        self._check_ready()
-        frame = encode_mode(speed_pct)
+            return st.ages(t0)["status"] < 0 and mode == (CTRL_CAN, move_mode)
+        self._check_ready(near_limits=move_mode == MOVE_P)
+        frame = encode_mode(speed_pct, move_mode)
+        name = "MOVE J" if move_mode == MOVE_J else "MOVE P"
         if not self._confirm(frame, 0.05, timeout_s, done):
-            raise PiperError(f"the arm did not confirm CAN control in MOVE P within {timeout_s} s "
+            raise PiperError(f"the arm did not confirm CAN control in {name} within {timeout_s} s "
                              f"(it reports {self.state().status.describe()}): check the teach "
                              "pendant and `python piper.py status`")
-        self._speed_pct = frame.data[2]
+        self._speed_pct, self._move_mode = frame.data[2], move_mode
+
+    def _wait_period(self, period_s: float) -> None:
+        """No command sooner than period_s after the last (so that a per-step cap is a speed cap)."""
+        period_s = max(period_s, MIN_COMMAND_PERIOD_S)
+        time.sleep(max(0.0, self._last_command_t + period_s - time.monotonic()))
 
     def move_to_pose(self, pose, gripper_m: float | None = None,
                      period_s: float = MIN_COMMAND_PERIOD_S) -> np.ndarray:
         """Target the fingertip pose (base frame: xyz m, flange rx ry rz rad) and optionally a
-        gripper opening (m), no sooner than period_s after the last target (so that a per-step
-        cap is a speed cap). Returns the pose sent, after every check and limit_target."""
-        period_s = max(period_s, MIN_COMMAND_PERIOD_S)
-        time.sleep(max(0.0, self._last_command_t + period_s - time.monotonic()))
+        gripper opening (m), no sooner than period_s after the last target. Returns the pose
+        sent, after every check and limit_target."""
+        self._wait_period(period_s)
         with self._send_lock:
+            if self._move_mode != MOVE_P:
+                raise PiperError("move_to_pose needs MOVE P: enter_can_control() first")
             st = self._check_ready()
             target, notes = limit_target(pose, self.tip(st), self._target, self.limits)
             frames = [encode_mode(self._speed_pct),
@@ -928,10 +892,24 @@ class PiperArm:
                 self._last_command_t, self._target = time.monotonic(), target
         return target
 
+    def move_joints(self, q, period_s: float = 0.05) -> None:
+        """MOVE J to joints q (rad, within JOINT_LIMITS_RAD): 0x151 MOVE J and 0x155-0x157, no
+        sooner than period_s after the last; the arm's planner moves every joint at once."""
+        self._wait_period(period_s)
+        with self._send_lock:
+            if self._move_mode != MOVE_J:
+                raise PiperError("move_joints needs MOVE J: enter_can_control(move_mode=MOVE_J)")
+            self._check_ready(near_limits=False)
+            frames = [encode_mode(self._speed_pct, MOVE_J), *encode_joints(q, ID_JOINT_CTRL)]
+            try:
+                self._send_group(frames)
+            finally:
+                self._last_command_t, self._target = time.monotonic(), np.asarray(q, float)
+
     def _hold(self, reason: str) -> None:
-        """Take no more targets; with fresh feedback, target the measured pose so the arm stops
-        there (the one target that skips limit_target: it is where the arm already is); with
-        stale feedback send nothing, blind."""
+        """Take no more targets; with fresh feedback, target the measured pose (or, in MOVE J, the
+        measured joints) so the arm stops there (the one target that skips limit_target: it is
+        where the arm already is); with stale feedback send nothing, blind."""
         with self._send_lock:
             if self.hold_reason:
                 return
@@ -942,9 +920,15 @@ class PiperArm:
             fresh = max(ages["status"], ages["ee_pose"]) <= self.limits.feedback_timeout_s
             if fresh and self._target is not None and not st.status.arm_status:
                 try:
-                    self._send_group([encode_mode(self._speed_pct), *encode_end_pose(st.ee_pose)])
+                    self._send_group(self._hold_group(st))
                 except Exception as e:
                     log.error("piper: could not send the hold target: %s", e)
+
+    def _hold_group(self, st: PiperState) -> list[Frame]:
+        if self._move_mode == MOVE_P:
+            return [encode_mode(self._speed_pct), *encode_end_pose(st.ee_pose)]
+        q = np.clip(st.joints, *np.transpose(JOINT_LIMITS_RAD))  # J2, J3 rest a hair beyond theirs
+        return [encode_mode(self._speed_pct, MOVE_J), *encode_joints(q, ID_JOINT_CTRL)]
 
     def _watchdog(self) -> None:
         """Once moving, hold on whatever move_to_pose would refuse, and on a stalled policy."""
@@ -952,7 +936,7 @@ class PiperArm:
             if self._target is None or self.hold_reason:  # not moving yet, or holding
                 continue
             try:
-                self._check_ready()
+                self._check_ready(near_limits=self._move_mode == MOVE_P)
                 idle = time.monotonic() - self._last_command_t
                 if idle > self.limits.policy_timeout_s:
                     self._hold(f"watchdog: no command for {idle:.2f} s (policy stalled?)")
@@ -984,16 +968,17 @@ def format_state(st: PiperState, tool_m: float = TOOL_M) -> str:
 
 
 # =================================================================================================
-# 7. Cameras, policy glue, the control loop
+# 6. Cameras, policy glue, the control loop
 # =================================================================================================
 class Camera:
     """read() -> (H, W, 3) uint8 RGB from a V4L2 / OpenCV capture, its mode set and checked:
     width x height, FOURCC, a one-frame buffer (the default ~4 frames add ~100 ms of lag).
-    Camera(None) gives black frames, for --sim and dry runs."""
+    Camera(None) gives black frames, for dry runs; frozen_after repeats of one frame raise."""
 
     def __init__(self, source: str | None, width: int = 640, height: int = 480,
-                 fourcc: str = "MJPG"):
+                 fourcc: str = "MJPG", frozen_after: int = 20):
         self.name, self.shape, self._cap = source, (height, width, 3), None
+        self.frozen_after, self._last, self._repeats = frozen_after, None, 0
         if source is None:
             return
         try:
@@ -1023,6 +1008,11 @@ class Camera:
         ok, bgr = self._cap.read()
         if not ok:
             raise PiperError(f"camera {self.name!r} stopped delivering frames")
+        same = self._last is not None and np.array_equal(bgr, self._last)
+        self._last, self._repeats = bgr, self._repeats + 1 if same else 0
+        if self._repeats >= self.frozen_after:  # a live sensor's noise changes every frame
+            raise SafetyError(f"camera {self.name!r} repeated one frame {self._repeats} times: "
+                              "frozen (a loose cable, a stalled driver?)")
         return np.ascontiguousarray(bgr[..., ::-1])  # OpenCV is BGR; the policy wants RGB
 
     def close(self) -> None:
@@ -1106,18 +1096,70 @@ def at_pose(arm: PiperArm, pose_b, tol_m: float = 0.005, tol_rad: float = 0.05) 
     return bool(np.linalg.norm(d[:3]) <= tol_m and np.abs(wrap_angle(d[3:])).max() <= tol_rad)
 
 
+def ready_joints(goal_b, limits: SafetyLimits) -> np.ndarray:
+    """(6,) joints (rad) that put the fingertip at goal_b (base frame) clear of every joint
+    limit by joint_margin; PiperError, with what to change, if there are none."""
+    flange = tip_to_flange(goal_b, limits.tool_m)
+    q, residual = inverse_kinematics(flange, READY_SEED)
+    q = wrap_angle(q)
+    where = f"the ready fingertip {np.round(np.asarray(goal_b[:3]) * 1e3).tolist()} mm (base)"
+    if residual > 1e-4:
+        raise PiperError(f"{where} is out of the arm's reach: move --ready or --world-xy")
+    for j, ((lo, hi), v) in enumerate(zip(JOINT_LIMITS_RAD, q)):
+        if not lo + limits.joint_margin_rad <= v <= hi - limits.joint_margin_rad:
+            raise PiperError(f"{where} needs J{j + 1} = {math.degrees(v):.0f} deg, too near its "
+                             f"limit [{math.degrees(lo):.0f}, {math.degrees(hi):.0f}]: lower "
+                             "--ready Z, or set the arm higher than the table (--table-z < 0)")
+    return q
+
+
+def check_joint_path(q0, q1, limits: SafetyLimits) -> None:
+    """PiperError unless the fingertip and the flange stay above the box floor all along the
+    joint-space line from q0 to q1 (the path of a MOVE J: every joint interpolated at once)."""
+    for s in np.linspace(0.0, 1.0, 21):
+        flange = forward_kinematics(np.asarray(q0) + s * np.subtract(q1, q0))
+        low = min(flange[2], tip_to_flange(flange, -limits.tool_m)[2])
+        if low < limits.box_min_m[2]:
+            raise PiperError(f"the joint-space move to the ready pose would dip to z = {low:.3f} m,"
+                             " below the box: jog the arm up (teach mode) and retry")
+
+
+def _cartesian_ok(tip_b, limits: SafetyLimits) -> bool:
+    """Whether a straight fingertip line can start here (near the box, tool down, wrist out)."""
+    try:
+        limit_target(tip_b, tip_b, None, limits)
+    except SafetyError:
+        return False
+    return True
+
+
 def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: float = 30.0,
              echo=print) -> None:
-    """Stream a straight line, every guard on, from the measured fingertip pose to the ready pose
-    at speed_m_s (and speed_m_s / tool_m rad/s: the flange end of the tool no faster), then wait
-    until the arm reports it there (5 mm, 3 deg) and at target. One far MOVE P target instead
-    would leave the path to the arm's planner, unchecked against the box and the keep-out."""
+    """From the rest pose (or wherever a straight line cannot start: the wrist in the keep-out,
+    the tool off vertical, the tip outside the box) a MOVE J at READY_JOINT_PCT % to the ready
+    joints, its path checked above the box floor. Then a straight line, every guard on, at
+    speed_m_s (and speed_m_s / tool_m rad/s) to the ready pose, and a wait until the arm reports
+    it there (5 mm, 3 deg) and at target. One far MOVE P target instead would leave the path to
+    the arm's planner, unchecked against the box and the keep-out."""
     goal = ready_pose_b(cfg)
     if limit_target(goal, goal, None, arm.limits)[1]:  # (the keep-out raises)
         raise PiperError(f"the ready point {np.round(goal[:3], 3).tolist()} m is outside the box")
+    q_goal, deadline = ready_joints(goal, arm.limits), time.monotonic() + timeout_s
     arm.enable()
+    if not _cartesian_ok(arm.tip(), arm.limits):
+        check_joint_path(arm.state().joints, q_goal, arm.limits)
+        arm.enter_can_control(READY_JOINT_PCT, move_mode=MOVE_J)
+        echo(f"ready: MOVE J to {np.round(np.degrees(q_goal), 1).tolist()} deg "
+             f"at {READY_JOINT_PCT} %")
+        while True:
+            arm.move_joints(q_goal)  # streamed at 20 Hz, as the SDK's demos do: feeds the watchdog
+            st = arm.state()
+            if arm.dry_run or (np.abs(st.joints - q_goal).max() < 0.01 and not st.status.motion_status):
+                break
+            if time.monotonic() > deadline:
+                raise PiperError(f"the arm did not reach the ready joints within {timeout_s} s")
     arm.enter_can_control(cfg.speed_pct)
-    target, deadline = arm.tip(), time.monotonic() + timeout_s
+    target = arm.tip()
     echo(f"ready: {np.linalg.norm(goal[:3] - target[:3]) * 1e3:.0f} mm to go at {speed_m_s} m/s")
     while True:
         delta = np.r_[goal[:3] - target[:3], wrap_angle(goal[3:] - target[3:])]
@@ -1169,34 +1211,28 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cf
 
 
 # =================================================================================================
-# 8. CLI: status, ready, run, estop
+# 7. CLI: status, ready, run, estop
 # =================================================================================================
-def open_bus(args) -> tuple[object, SimPiper | None]:
-    """The transport the flags name, and the simulated arm behind it for --sim."""
-    if args.sim:
-        bus = MemoryBus()
-        return bus.open("host"), SimPiper(bus.open("sim")).start()
-    if args.can:
-        return SocketCANBus(args.can), None
-    if args.slcan:
-        return SlcanBus(args.slcan, open_delay_s=args.slcan_delay), None
-    interface, sep, channel = args.python_can.partition(":")
-    if not sep:
-        raise PiperError("--python-can wants INTERFACE:CHANNEL, e.g. pcan:PCAN_USBBUS1")
-    return PythonCanBus(interface, channel), None
+def open_bus(args):
+    """The python-can bus the flags name; a dry run opens none (and so needs no arm)."""
+    if args.dry_run:
+        return MemoryBus().open("dry-run")
+    return PythonCanBus(args.interface, args.channel)
 
 
 def limits_and_config(args) -> tuple[SafetyLimits, RunConfig | None]:
     """Flags -> validated limits and run config; a real move needs a box above the table."""
     if args.command == "status":
         return SafetyLimits(tool_m=args.tool_m), None
-    if not (args.sim or args.dry_run or args.workspace):
+    if not (args.dry_run or args.workspace):
         raise PiperError("a real run needs --workspace XMIN XMAX YMIN YMAX ZMIN ZMAX (base, m)")
     box = args.workspace or SIM_BOX_B
     if box[4] < args.table_z:
         raise PiperError(f"--workspace ZMIN {box[4]} is below the table plane (--table-z)")
+    speed, rot = getattr(args, "max_speed", args.ready_speed), getattr(args, "max_rot_speed", 0)
+    rate = joint_rate_bound(speed, rot * getattr(args, "free_rotation", False), args.keepout_m)
     limits = SafetyLimits(box[0::2], box[1::2], tool_m=args.tool_m, keepout_m=args.keepout_m,
-                          joint_jump_rad=math.radians(args.joint_jump_deg),
+                          max_tilt_rad=math.radians(args.max_tilt_deg), max_joint_rate=rate,
                           policy_timeout_s=args.policy_timeout,
                           gripper_effort_nm=args.gripper_effort)
     cfg = RunConfig(math.radians(args.world_yaw_deg), (*args.world_xy, args.table_z),
@@ -1208,11 +1244,10 @@ def _with_arm(args, body) -> int:
     """Open the bus and a PiperArm, run body(arm, cfg), close everything; Ctrl-C or SIGTERM holds
     the arm and returns 130."""
     limits, cfg = limits_and_config(args)
-    transport, sim = open_bus(args)
-    arm = PiperArm(transport, limits, dry_run=args.dry_run)
+    arm = PiperArm(open_bus(args), limits, dry_run=args.dry_run)
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill PID` holds too
     try:
-        arm.connect(timeout_s=args.timeout)
+        arm.connect(timeout_s=0.0 if args.dry_run else args.timeout)
         return body(arm, cfg) or 0
     except KeyboardInterrupt:
         arm.stop()
@@ -1221,8 +1256,6 @@ def _with_arm(args, body) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         arm.close()
-        if sim:
-            sim.close()
 
 
 def cmd_status(args) -> int:
@@ -1254,19 +1287,25 @@ def cmd_run(args) -> int:
     rate = float(trained_hz if args.rate is None else args.rate)
     if not 0 < rate <= 50:
         raise PiperError(f"--rate must be in (0, 50] Hz, got {rate:g} (trained: {trained_hz} Hz)")
+    if rate != trained_hz:
+        log.warning("piper: --rate %g Hz is not the %g Hz the policy was trained at: its steps "
+                    "will come faster or slower than in training", rate, trained_hz)
     cams = []
     for flag, src in (("--third-cam", args.third_cam), ("--wrist-cam", args.wrist_cam)):
-        if src is None and not (args.sim or args.dry_run):
+        if src is None and not args.dry_run:
             raise PiperError(f"a real run needs {flag} (`v4l2-ctl --list-devices`)")
-        cams.append(Camera(src, args.cam_width, args.cam_height, args.cam_format))
+        cams.append(Camera(src, args.cam_width, args.cam_height, args.cam_format,
+                           frozen_after=args.cam_frozen))
 
     def body(arm, cfg):
         cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed = rate, args.max_speed, args.max_rot_speed
         cfg.free_rotation = args.free_rotation
         dry = " (dry run: frames are printed, not sent)" if args.dry_run else ""
+        if arm.assumed:  # no arm: start where `ready` would leave it
+            go_ready(arm, cfg, speed_m_s=args.ready_speed)
         print(f"PIPER on {arm.transport.name}{dry}; {rate:g} Hz, tip <= {args.max_speed} m/s, "
               f"box {arm.limits.box_min_m}..{arm.limits.box_max_m} m.\nStop: Ctrl-C here or "
-              f"`kill -INT {os.getpid()}` (holds); `piper.py estop` on SocketCAN (the arm sinks).")
+              f"`kill -INT {os.getpid()}` (holds); `piper.py estop` on socketcan (the arm sinks).")
         steps = run_policy(arm, policy, args.instruction, cams[0], cams[1], cfg,
                            max_steps=args.steps or None)
         print(f"done after {steps} steps; the arm holds its pose, motors on.")
@@ -1281,32 +1320,31 @@ def cmd_estop(args) -> int:
     if args.dry_run:
         print(f"dry-run  {encode_estop()}")
         return 0
-    transport, sim = open_bus(args)
+    transport = open_bus(args)
     try:
         transport.send(encode_estop())
         print(f"sent quick stop {encode_estop()} on {transport.name}: the arm SINKS slowly, "
               "support it (README: Stopping).")
     finally:
         transport.close()
-        if sim:
-            sim.close()
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piper.py", description=__doc__.split("\n")[0],
-                                     epilog="Try --sim first; add --dry-run on the real arm first.")
+                                     epilog="Try --dry-run first: it needs no arm and sends nothing.")
     sub = parser.add_subparsers(dest="command", required=True)
     F = float
-    common = [("--slcan-delay", F, 2.0, "s to wait after opening an slcan port (2: adapters that "
-                                        "reset on open; a CANable: 0)"),
+    common = [("--interface", str, "socketcan", "python-can interface: socketcan, slcan, pcan, "
+                                                "kvaser, ... (`pip install python-can`)"),
+              ("--channel", str, "can0", "python-can channel: can0, /dev/ttyACM0, PCAN_USBBUS1, ..."),
               ("--timeout", F, 2.0, "s to wait for feedback"),
               ("--tool-m", F, TOOL_M, "flange -> fingertip point along the flange z axis, m")]
     arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the "
                                  "box may not reach below it; the world frame's z = 0"),
            ("--world-yaw-deg", F, 90.0, "rotation about z from the world frame to the base, deg"),
            ("--keepout-m", F, 0.12, "keep the wrist centre this far from the base axis, m"),
-           ("--joint-jump-deg", F, 17.0, "hold when a joint's feedback jumps more than this, deg"),
+           ("--max-tilt-deg", F, 30.0, "keep the tool axis this close to straight down, deg"),
            ("--speed", F, 30.0, "PIPER speed percent in MOVE P, 0..100"),
            ("--policy-timeout", F, 1.0, "watchdog: hold if no command for this long, s"),
            ("--gripper-effort", F, 1.0, "gripper effort limit, N*m (0..5)"),
@@ -1321,7 +1359,8 @@ def build_parser() -> argparse.ArgumentParser:
            ("--wrist-cam", str, None, "wrist camera: index or path (needed on the arm)"),
            ("--cam-width", int, 640, "camera frame width, pixels"),
            ("--cam-height", int, 480, "camera frame height, pixels"),
-           ("--cam-format", str, "MJPG", "camera FOURCC, e.g. MJPG or YUYV")]
+           ("--cam-format", str, "MJPG", "camera FOURCC, e.g. MJPG or YUYV"),
+           ("--cam-frozen", int, 20, "hold when a camera repeats one frame this many times")]
     for name, func, text, flags in (
             ("status", cmd_status, "print the decoded feedback once", common),
             ("ready", cmd_ready, "move slowly to the ready pose and confirm it", common + arm),
@@ -1329,14 +1368,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("estop", cmd_estop, "quick stop (0x150 01): the arm sinks, it does not hold", common)):
         p = sub.add_parser(name, help=text, description=text)
         p.set_defaults(func=func)
-        g = p.add_mutually_exclusive_group(required=True)
-        g.add_argument("--can", metavar="IFACE", help="SocketCAN interface, e.g. can0 (Linux)")
-        g.add_argument("--slcan", metavar="PORT", help="slcan serial adapter, e.g. /dev/ttyACM0")
-        g.add_argument("--python-can", metavar="INTERFACE:CHANNEL",
-                       help="any python-can bus, e.g. pcan:PCAN_USBBUS1")
-        g.add_argument("--sim", action="store_true", help="a simulated PIPER at the ready pose")
         p.add_argument("--dry-run", action="store_true",
-                       help="print the frames instead of sending them (status sends none)")
+                       help="open no bus: print the frames, send nothing, assume the arm follows")
         for flag, kind, default, help_text in flags:
             p.add_argument(flag, type=kind, default=default, help=help_text)
         if flags is common:
@@ -1362,7 +1395,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         return args.func(args)
-    except PiperError as e:
+    except (PiperError, OSError) as e:  # a bus error included: the arm holds, one line
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
