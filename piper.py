@@ -235,8 +235,10 @@ class ArmStatus(NamedTuple):
         mode = _name(CTRL_MODE_NAMES, self.ctrl_mode)
         status = _name(ARM_STATUS_NAMES, self.arm_status)
         moving = "moving" if self.motion_status else "at target"
+        bad = [f"J{j + 1} {what}" for j in range(6) for bit, what in ((j, "no communication"),
+               (j + 8, "over limit")) if self.err_code >> bit & 1]
         return (f"{mode}, {status}, move mode {self.mode_feed}, {moving}, "
-                f"error bits 0x{self.err_code:04X}")
+                f"error bits 0x{self.err_code:04X}{' (' + ', '.join(bad) + ')' if bad else ''}")
 
 
 class Part(NamedTuple):

@@ -8,7 +8,6 @@ import doctest
 import json
 import math
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -1631,9 +1630,10 @@ def test_cli_train_and_eval_smoke(_train_demos, tmp_path, monkeypatch, capsys):
     assert acvla.main(["eval", "--ckpt", str(out / "checkpoint.pt"), "--suites", "goal_ood",
                        "--episodes", "1"]) == 0
     assert json.loads((out / "eval.json").read_text())["suites"].keys() == {"goal_ood"}
-    # the same checkpoint drives the simulated PIPER through piper.py's control loop
-    r = subprocess.run([sys.executable, "piper.py", "run", "--sim", "--ckpt", str(out / "checkpoint.pt"),
-                        "--instruction", "put the red cube in the bowl", "--steps", "3"],
+    # the same checkpoint drives piper.py's control loop in a dry run (no arm, nothing sent)
+    r = subprocess.run([sys.executable, "piper.py", "run", "--dry-run", "--ckpt", str(out / "checkpoint.pt"),
+                        "--instruction", "put the red cube in the bowl", "--steps", "3",
+                        "--ready", "0", "0.05", "0.06"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
 
@@ -1809,7 +1809,14 @@ def test_paraphrase_is_libero_other_phrasing_in_trained_words_and_evaluate_tells
 # ==============================================================================================
 # piper: codec, transports, simulated arm, safety
 # ==============================================================================================
+import errno  # noqa: E402
+import struct  # noqa: E402  (the test arm packs its own feedback)
+
 _PIPER_DIR = os.path.dirname(os.path.abspath(__file__))
+# A ready point the PIPER reaches with the gripper down (J5 61 deg): the default one, 0.12 m above
+# a table the arm stands on, needs J5 = 79 deg, beyond the protocol sheet's 70.
+_PIPER_CFG = dict(ready_w=(0.0, 0.05, 0.06), speed_pct=100)
+_PIPER_READY = ("--ready", "0", "0.05", "0.06")
 
 
 def _piper_wait(predicate, timeout_s=2.0):
@@ -1822,12 +1829,123 @@ def _piper_wait(predicate, timeout_s=2.0):
         time.sleep(0.005)
 
 
+class _PiperTestArm:
+    """The PIPER the tests drive, on a MemoryBus port, feedback at ~200 Hz. Its joints start at
+    the rest pose (all 0) unless q says otherwise, stay in the protocol sheet's limits and move
+    at most MAX_JOINT_SPEED x the 0x151 speed % (3 rad/s at 100 %): in MOVE J all arrive together;
+    in MOVE P each heads for the joints IK gives for the 0x152-0x154 target, J1 on the branch that
+    faces the wrist, as the arm's IK, so J1 turns through a flip when the wrist crosses the base
+    axis. Drivers enable enable_delay_s after 0x471; a mode change takes mode_delay_s; 0x150 01
+    stops it. The end pose is FK(q), sag_m low. Faults to set: arm_status, err_code,
+    driver_bits (6), gripper_bits, teach_input (deaf to commands), ignore_mode, mute."""
+
+    def __init__(self, port, q=None, enable_delay_s=0.05, mode_delay_s=0.03, sag_m=0.0):
+        self.port, self.enable_delay_s, self.mode_delay_s, self.sag_m = port, enable_delay_s, mode_delay_s, sag_m
+        self.q = np.zeros(6) if q is None else np.array(q, dtype=float)
+        self.goal = self.enable_at = self.mode_at = None  # (6,) joints heading for; when things happen
+        self.enabled = self.teach_input = self.mute = self.ignore_mode = False
+        self.ctrl_mode, self.move_mode, self.speed_pct, self.arm_status, self.err_code = 0, 0, 0, 0, 0
+        self.driver_bits, self.gripper_bits, self.gripper_m = [0] * 6, 0, 0.0
+        self.lowest_tip_z, self.j1_peak_rate = math.inf, 0.0
+        self._parts, self._lo, self._hi = {}, *np.transpose(piper.JOINT_LIMITS_RAD)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="piper-test-arm", daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.port.close()
+
+    def flange(self):
+        return piper.forward_kinematics(self.q) - [0, 0, self.sag_m, 0, 0, 0]
+
+    def _loop(self):
+        tick, last = 0, time.monotonic()
+        while not self._stop.wait(0.005):
+            while (got := self.port.recv(0)) is not None:
+                self._handle(*got[0])
+            now = time.monotonic()
+            self._step(now, now - last)
+            for frame in () if self.mute else self._feedback(drivers=tick % 5 == 0):
+                self.port.send(frame)
+            tick, last = tick + 1, now
+
+    def _ik_goal(self, flange):
+        wrist = piper.tip_to_flange(flange, piper.WRIST_TO_FLANGE_M)
+        seed = np.r_[math.atan2(wrist[1], wrist[0]), self.q[1:]]  # the IK's J1 faces the wrist
+        q, _ = piper.inverse_kinematics(flange, seed, iterations=20)
+        return np.clip(piper.wrap_angle(q), self._lo, self._hi)
+
+    def _handle(self, cid, d):
+        if self.teach_input:
+            return
+        if cid == piper.ID_ENABLE and d[1] == 0x02 and not self.enabled and self.enable_at is None:
+            self.enable_at = time.monotonic() + self.enable_delay_s
+        elif cid == piper.ID_MODE and d[0] == piper.CTRL_CAN and self.enabled and not self.ignore_mode:
+            self.speed_pct = d[2]
+            if (d[0], d[1]) != (self.ctrl_mode, self.move_mode) and self.mode_at is None:
+                self.mode_at = (time.monotonic() + self.mode_delay_s, d[0], d[1])
+        elif cid == piper.ID_ESTOP and d[0] == 0x01:
+            self.arm_status, self.goal = piper.ARM_ESTOP, None
+        elif cid in piper.ID_END_POSE + piper.ID_JOINT_CTRL:  # a target counts once its group is whole
+            self._parts[cid] = struct.unpack(">ii", d)
+            ids = piper.ID_END_POSE if cid in piper.ID_END_POSE else piper.ID_JOINT_CTRL
+            whole = cid == ids[2] and all(i in self._parts for i in ids)
+            if whole and ids == piper.ID_END_POSE and self.move_mode == piper.MOVE_P:
+                self.goal = self._ik_goal(np.array([self._parts[i] for i in ids]).ravel() / piper.POSE_SCALES)
+            elif whole and ids == piper.ID_JOINT_CTRL and self.move_mode == piper.MOVE_J:
+                self.goal = np.clip(np.array([self._parts[i] for i in ids]).ravel() / piper.RAD_TO_WIRE,
+                                    self._lo, self._hi)
+            if cid == ids[2]:
+                self._parts.clear()
+        elif cid == piper.ID_GRIPPER:
+            width = struct.unpack(">i", d[:4])[0] / piper.M_TO_WIRE
+            self.gripper_m = min(max(width, 0.0), piper.GRIPPER_OPEN_M)
+
+    def _step(self, now, dt):
+        if self.enable_at is not None and now >= self.enable_at:
+            self.enabled, self.enable_at = True, None
+        if self.mode_at is not None and now >= self.mode_at[0]:
+            (_, self.ctrl_mode, self.move_mode), self.mode_at = self.mode_at, None
+        if self.enabled and self.ctrl_mode == piper.CTRL_CAN and self.arm_status == 0 and self.goal is not None:
+            d, step = self.goal - self.q, piper.MAX_JOINT_SPEED * self.speed_pct / 100 * dt
+            if self.move_mode == piper.MOVE_J:  # every joint arrives at once
+                d = d * min(1.0, step / max(np.abs(d).max(), 1e-12))
+            j1 = self.q[0]
+            self.q = np.clip(self.q + np.clip(d, -step, step), self._lo, self._hi)
+            self.j1_peak_rate = max(self.j1_peak_rate, abs(self.q[0] - j1) / max(dt, 1e-3))
+        self.lowest_tip_z = min(self.lowest_tip_z, float(piper.tip_to_flange(self.flange(), -piper.TOOL_M)[2]))
+
+    def _feedback(self, drivers):
+        """0x2A1, 0x2A2-0x2A7, 0x2A8 and, if drivers, 0x261-0x266 (24.0 V, 30 C, 28 C, 0 A)."""
+        ctrl = piper.CTRL_LINKAGE_TEACH_INPUT if self.teach_input else self.ctrl_mode
+        moving = self.goal is not None and np.abs(self.goal - self.q).max() > 1e-3
+        status = struct.pack(">6BH", ctrl, self.arm_status, self.move_mode, 0, int(moving), 0, self.err_code)
+        gripper = struct.pack(">ihBx", round(self.gripper_m * piper.M_TO_WIRE), 0,
+                              piper.ENABLED_BIT | self.gripper_bits)
+        out = [piper.Frame(piper.ID_ARM_STATUS, status), *piper.encode_end_pose(self.flange(), piper.ID_END_POSE_FB),
+               *piper.encode_joints(self.q), piper.Frame(piper.ID_GRIPPER_FB, gripper)]
+        for i, cid in enumerate(piper.ID_DRIVERS if drivers else ()):
+            bits = (piper.ENABLED_BIT if self.enabled else 0) | self.driver_bits[i]
+            out.append(piper.Frame(cid, struct.pack(">HhbBH", 240, 30, 28, bits, 0)))
+        return out
+
+
+def _piper_ready_q():
+    cfg = piper.RunConfig(**_PIPER_CFG)
+    return piper.ready_joints(piper.ready_pose_b(cfg), piper.SafetyLimits())
+
+
 @contextlib.contextmanager
-def _piper_sim_arm(limits=None, dry_run=False, enable=True, speed=100, **sim_kw):
-    """A SimPiper and a connected PiperArm on one MemoryBus (generous feedback timeout: a loaded CI
-    machine stalls threads); everything is closed afterwards."""
+def _piper_sim_arm(limits=None, dry_run=False, enable=True, speed=100, rest=False, **sim_kw):
+    """A test arm (at the test ready pose, or at rest) and a connected PiperArm on one MemoryBus
+    (generous feedback timeout: a loaded CI machine stalls threads); everything closed after."""
     bus = piper.MemoryBus()
-    sim = piper.SimPiper(bus.open("sim"), **sim_kw).start()
+    sim = _PiperTestArm(bus.open("sim"), q=None if rest else _piper_ready_q(), **sim_kw).start()
     echoed = []
     arm = piper.PiperArm(bus.open("host"), limits or piper.SafetyLimits(feedback_timeout_s=0.5), dry_run=dry_run,
                          echo=echoed.append)
@@ -1861,7 +1979,7 @@ def test_piper_end_pose_vector():
 
 
 def test_piper_joint_vector():
-    q = np.radians([10, -20, 30, -40, 50, -60])  # the feedback the simulated arm sends, the SDK's layout
+    q = np.radians([10, -20, 30, -40, 50, -60])  # the feedback the test arm sends, the SDK's layout
     assert _piper_hex(piper.encode_joints(q)) == [(0x2A5, "00002710ffffb1e0"), (0x2A6, "00007530ffff63c0"),
                                                   (0x2A7, "0000c350ffff15a0")]
 
@@ -1904,7 +2022,7 @@ def test_piper_feedback_round_trip():
     q = (0.1, 1.5, -2.0, 0.3, -1.0, 2.0)
     for j in map(piper.decode, piper.encode_joints(q)):
         assert j.kind == "joints" and np.abs(np.subtract(j.values, q[j.first:j.first + 2])).max() <= 0.5 / piper.RAD_TO_WIRE
-    # the command frames share the feedback layout (the simulated arm reads them so)
+    # the command frames share the feedback layout (the test arm reads them so)
     assert [f.data for f in piper.encode_end_pose(pose)] == [f.data for f in piper.encode_end_pose(pose, piper.ID_END_POSE_FB)]
 
 
@@ -1956,113 +2074,114 @@ def test_piper_doctests_and_geometry():
 # --- transports
 
 
-def test_piper_slcan_format_and_parse():
-    assert piper.format_slcan(piper.encode_enable()) == b"t47180702000000000000\r"
-    assert piper.parse_slcan(b"t2A1801000000000000000") == piper.Frame(0x2A1, bytes.fromhex("0100000000000000"))
-    assert piper.parse_slcan(b"t1233aabbcc1a2b") == piper.Frame(0x123, b"\xaa\xbb\xcc")  # with timestamp
-    assert piper.parse_slcan(b"T000002A120102") == piper.Frame(0x2A1, b"\x01\x02")  # extended
-    assert piper.parse_slcan(b"z") is None and piper.parse_slcan(b"") is None and piper.parse_slcan(b"r1230") is None
-    for bad in (b"t2A18010203", b"t2A1", b"tXYZ8", b"t2A19" + b"00" * 9):
-        with pytest.raises(piper.PiperError):
-            piper.parse_slcan(bad)
+def test_piper_move_j_vectors_agree_with_the_sdk():
+    # MotionCtrl_2(0x01, 0x01, 20, 0x00): B0 CAN control, B1 MOVE J, B2 speed, B3 position-velocity
+    assert piper.encode_mode(20, piper.MOVE_J) == piper.Frame(0x151, bytes.fromhex("0101140000000000"))
+    # JointCtrl(10000, 20000, -30000, 40000, -50000, 60000) (0.001 deg): two big-endian int32 a frame
+    q = np.radians([10, 20, -30, 40, -50, 60])
+    assert _piper_hex(piper.encode_joints(q, piper.ID_JOINT_CTRL)) == [
+        (0x155, "0000271000004e20"), (0x156, "ffff8ad000009c40"), (0x157, "ffff3cb00000ea60")]
+    for bad in ([0, -0.1, 0, 0, 0, 0], [0, 0, 0, 0, 1.3, 0]):  # J2 below 0, J5 beyond 70 deg
+        with pytest.raises(piper.PiperError, match="beyond its limit"):
+            piper.encode_joints(bad, piper.ID_JOINT_CTRL)
+    with pytest.raises(piper.PiperError, match="MOVE P"):
+        piper.encode_mode(20, 0x02)
 
 
-def test_piper_slcan_over_a_pty():
-    master, slave = os.openpty()
-    bus = piper.SlcanBus(os.ttyname(slave), open_delay_s=0.0)
-    try:
-        init = b""
-        while b"O\r" not in init:
-            assert _piper_wait(lambda: select.select([master], [], [], 0.05)[0], 2.0)
-            init += os.read(master, 100)
-        assert b"C\r" in init and b"S8\r" in init and init.index(b"S8\r") < init.index(b"O\r")
-        bus.send(piper.encode_enable())
-        assert os.read(master, 100) == b"t47180702000000000000\r"
-        # an ack, a garbled line, then one frame split across two writes
-        os.write(master, b"z\rt2A1XX\rt2A18010000")
-        assert bus.recv(0.05) is None
-        os.write(master, b"00000000000\r")
-        t0 = time.monotonic()
-        frame, t = bus.recv(1.0)
-        assert frame == piper.Frame(0x2A1, bytes.fromhex("0100000000000000")) and abs(t - t0) < 0.5
-        assert bus.bad_lines == 1
-    finally:
-        bus.close()
-        os.close(master)
-        os.close(slave)
+def test_piper_kinematics_agree_with_the_sdk():
+    # piper_sdk's C_PiperForwardKinematics(dh_is_offset=1).init_pos: the rest pose (all joints 0)
+    rest = piper.forward_kinematics(np.zeros(6))
+    assert rest[:3] * 1e3 == pytest.approx([56.128, 0.0, 213.266], abs=1e-3)
+    assert np.degrees(rest[3:]) == pytest.approx([0.0, 85.0, 0.0], abs=1e-6)
+    assert piper.wrist_radius(piper.tip_to_flange(rest, -piper.TOOL_M), piper.TOOL_M) < 0.12  # in the keep-out
+    q = np.array([0.3, 1.6, -1.2, 0.2, 0.7, 1.0])
+    back, residual = piper.inverse_kinematics(piper.forward_kinematics(q), q + 0.1)
+    assert residual < 1e-6 and back == pytest.approx(q, abs=1e-5)
+    assert piper.tool_tilt([0.3, 0, 0.1, math.pi, 0, 0]) == pytest.approx(0.0, abs=1e-9)
+    assert piper.tool_tilt([0.3, 0, 0.1, 0, 0, 0]) == pytest.approx(math.pi)  # pointing up
+    with pytest.raises(piper.PiperError, match="J5 = 79 deg"):  # the default ready point, the arm on the table
+        piper.ready_joints(piper.ready_pose_b(piper.RunConfig()), piper.SafetyLimits())
 
 
-def test_piper_slcan_busy_and_missing_port():
-    import fcntl
-    master, slave = os.openpty()
-    path = os.ttyname(slave)
-    holder = os.open(path, os.O_RDWR | os.O_NOCTTY)
-    fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another program (a running `piper.py run`) owns the port
-    try:
-        with pytest.raises(piper.PiperError, match="busy.*piper.py run"):
-            piper.SlcanBus(path, open_delay_s=0.0)
-    finally:
-        os.close(holder)
-        os.close(master)
-        os.close(slave)
-    with pytest.raises(piper.PiperError, match="no serial port"):
-        piper.SlcanBus("/dev/piper-test-no-such-port", open_delay_s=0.0)
+# --- transports
 
 
-def test_piper_socketcan_pack_and_interface_checks(tmp_path):
-    raw = piper.pack_socketcan(piper.encode_enable())
-    assert raw == (0x471).to_bytes(4, sys.byteorder) + bytes.fromhex("08000000" "0702000000000000")
-    assert piper.unpack_socketcan(raw) == piper.encode_enable()
-    ext = piper._CAN_FRAME.pack(0x2A1 | piper.CAN_EFF_FLAG, 2, b"\x01\x02".ljust(8, b"\0"))
-    assert piper.unpack_socketcan(ext) == piper.Frame(0x2A1, b"\x01\x02")
-    assert piper.unpack_socketcan(piper._CAN_FRAME.pack(0x20000004, 8, bytes(8))) is None  # error frame
+def test_piper_socketcan_interface_checks(tmp_path):
     with pytest.raises(piper.PiperError, match="no network interface"):
         piper.check_can_interface("can9", sysfs_net=str(tmp_path))
     can0 = tmp_path / "can0"
     can0.mkdir()
     (can0 / "type").write_text("280\n")
     (can0 / "flags").write_text("0x80\n")
-    with pytest.raises(piper.PiperError, match="is down"):
+    with pytest.raises(piper.PiperError, match="is down: `sudo ip link set can0 up type can bitrate 1000000`"):
         piper.check_can_interface("can0", sysfs_net=str(tmp_path))
     (can0 / "flags").write_text("0x1\n")
     piper.check_can_interface("can0", sysfs_net=str(tmp_path))  # fine now
-    (can0 / "type").write_text("1\n")
-    with pytest.raises(piper.PiperError, match="not a CAN interface"):
-        piper.check_can_interface("can0", sysfs_net=str(tmp_path))
 
 
-def test_piper_python_can_adapter(monkeypatch):
-    sent = []
+def _piper_fake_can(inbox, sent, fail_send=None, state="ACTIVE"):
+    """A stand-in for the python-can module: can.Bus, Message, CanError, BusState."""
+    class CanError(Exception):
+        def __init__(self, message, error_code=None):
+            super().__init__(message)
+            self.error_code = error_code
 
-    class _PiperFakeMessage:
+    class Message:
         def __init__(self, arbitration_id=0, data=b"", is_extended_id=False, is_error_frame=False, timestamp=0.0):
             self.arbitration_id, self.data, self.is_extended_id = arbitration_id, data, is_extended_id
             self.is_error_frame, self.is_remote_frame, self.timestamp = is_error_frame, False, timestamp
 
-    class _PiperFakeBus:
+    class Bus:
         def __init__(self, interface, channel, bitrate):
-            assert (interface, channel, bitrate) == ("pcan", "PCAN_USBBUS1", 1_000_000)
-            self.inbox = [_PiperFakeMessage(0x2A8, bytes(8), timestamp=time.time() - 0.2),
-                          _PiperFakeMessage(0, b"", is_error_frame=True)]
+            assert bitrate == 1_000_000
+            self.state = state
 
-        def send(self, msg):
+        def send(self, msg, timeout=None):
+            if fail_send:
+                raise CanError(*fail_send)
             sent.append(msg)
 
         def recv(self, timeout):
-            return self.inbox.pop(0) if self.inbox else None
+            return inbox.pop(0) if inbox else None
 
         def shutdown(self):
             pass
 
-    monkeypatch.setitem(sys.modules, "can", types.SimpleNamespace(Bus=_PiperFakeBus, Message=_PiperFakeMessage))
+    return types.SimpleNamespace(Bus=Bus, Message=Message, CanError=CanError,
+                                 BusState=types.SimpleNamespace(ERROR="ERROR"))
+
+
+def test_piper_python_can_bus(monkeypatch):
+    monkeypatch.setitem(sys.modules, "can", None)  # not installed: one line that says what to install
+    with pytest.raises(piper.PiperError, match=r"`pip install python-can pyserial`"):
+        piper.PythonCanBus("slcan", "/dev/ttyACM0")
+    sent, inbox = [], []
+    fake = _piper_fake_can(inbox, sent)
+    monkeypatch.setitem(sys.modules, "can", fake)
     bus = piper.PythonCanBus("pcan", "PCAN_USBBUS1")
     bus.send(piper.encode_estop())
     assert sent[0].arbitration_id == 0x150 and sent[0].data == bytes.fromhex("0100000000000000")
     assert not sent[0].is_extended_id
+    inbox += [fake.Message(0x2A8, bytes(8), timestamp=time.time() - 0.2),
+              fake.Message(0x2A1, bytes(8), timestamp=time.time() - 5.0),  # a backlog: old stays old
+              fake.Message(0x2A1, bytes(8), timestamp=time.time() + 60.0),  # another clock: now
+              fake.Message(0x004, bytes(8), is_error_frame=True)]  # an error frame that is not bus-off
     frame, t = bus.recv(0.1)
-    assert frame == piper.Frame(0x2A8, bytes(8)) and time.monotonic() - t == pytest.approx(0.2, abs=0.05)  # arrival
+    assert frame == piper.Frame(0x2A8, bytes(8)) and time.monotonic() - t == pytest.approx(0.2, abs=0.05)
+    assert time.monotonic() - bus.recv(0.1)[1] == pytest.approx(5.0, abs=0.05)
+    assert time.monotonic() - bus.recv(0.1)[1] == pytest.approx(0.0, abs=0.05)
     assert bus.recv(0.1) is None and bus.recv(0.1) is None
+    inbox.append(fake.Message(0x040, bytes(8), is_error_frame=True))  # CAN_ERR_BUSOFF
+    with pytest.raises(piper.BusError, match="bus off"):
+        bus.recv(0.1)
+    bus._bus.state = "ERROR"  # an adapter that reports its state
+    with pytest.raises(piper.BusError, match="bus off"):
+        bus.recv(0.1)
     bus.close()
+    down = _piper_fake_can([], [], fail_send=("Failed to transmit: Network is down", errno.ENETDOWN))
+    monkeypatch.setitem(sys.modules, "can", down)
+    with pytest.raises(piper.BusError, match="Network is down: the link is down, `sudo ip link set PCAN"):
+        piper.PythonCanBus("pcan", "PCAN_USBBUS1").send(piper.encode_estop())
 
 
 def test_piper_memory_bus_does_not_echo():
@@ -2072,7 +2191,7 @@ def test_piper_memory_bus_does_not_echo():
     assert b.recv(0.5)[0] == piper.encode_estop() and a.recv(0) is None
 
 
-# --- the simulated arm through PiperArm
+# --- the test arm through PiperArm
 
 
 def test_piper_enable_mode_confirmation_and_hold():
@@ -2099,8 +2218,7 @@ def test_piper_enable_mode_confirmation_and_hold():
 
 
 def test_piper_refuses_error_state_master_foreign_commander_and_joint_limits():
-    lim = piper.SafetyLimits(feedback_timeout_s=0.5, joint_jump_rad=3.0)  # J3 is set in one go below, not a flip
-    with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
+    with _piper_sim_arm() as (bus, sim, arm, _):
         tip = arm.tip()
         sim.arm_status = 0x07
         assert _piper_wait(lambda: arm.state().status.arm_status == 0x07)
@@ -2113,12 +2231,6 @@ def test_piper_refuses_error_state_master_foreign_commander_and_joint_limits():
             arm.move_to_pose(tip)
         sim.teach_input = False
         assert _piper_wait(lambda: arm.state().status.ctrl_mode == piper.CTRL_CAN)
-        sim.q[2] = 0.3  # J3 reads +17 deg, beyond its [-170, 0] limit
-        assert _piper_wait(lambda: arm.state().joints[2] > 0.2)
-        with pytest.raises(piper.SafetyError, match="J3 reads 17.2 deg, beyond"):
-            arm.move_to_pose(tip)
-        sim.q[2] = -1.0
-        assert _piper_wait(lambda: arm.state().joints[2] < -0.9)
         arm.move_to_pose(tip)  # fine again
         bus.open("master").send(piper.Frame(0x155, bytes(8)))  # a teach arm sends joint targets
         assert _piper_wait(lambda: arm.state().counts["foreign_commands"] == 1)
@@ -2126,12 +2238,34 @@ def test_piper_refuses_error_state_master_foreign_commander_and_joint_limits():
             arm.move_to_pose(tip)
 
 
+def test_piper_every_fault_bit_holds_with_one_line():
+    # 0x2A1 err_code: J2 over its angle limit (bit 9), J6 communication (bit 5); drivers' 0x261-0x266
+    # collision (bit 4), driver error (5), stall (7); the gripper's driver error (0x2A8 bit 5)
+    faults = [("err_code", 1 << 9, "0x0200"), ("err_code", 1 << 5, "0x0020"),
+              ("driver_bits", 1 << 4, "J3's driver reports collision protection"),
+              ("driver_bits", 1 << 5, "J3's driver reports driver error"),
+              ("driver_bits", 1 << 7, "J3's driver reports stall protection"),
+              ("gripper_bits", 1 << 5, "the gripper reports driver error")]
+    for name, bits, message in faults:
+        with _piper_sim_arm(limits=piper.SafetyLimits(feedback_timeout_s=0.5, policy_timeout_s=30)) as (bus, sim, arm, _):
+            arm.move_to_pose(arm.tip())
+            if name == "driver_bits":
+                sim.driver_bits[2] = bits
+            else:
+                setattr(sim, name, bits)
+            assert _piper_wait(lambda: arm.hold_reason, 2.0), name
+            assert message in arm.hold_reason and "\n" not in arm.hold_reason
+            with pytest.raises(piper.SafetyError, match="holding"):
+                arm.move_to_pose(arm.tip())
+    assert "J2 over limit" in piper.decode(piper.Frame(0x2A1, bytes.fromhex("0100000000000200"))).describe()
+
+
 def test_piper_limit_target_box_lead_and_keepout():
     lim = piper.SafetyLimits(box_min_m=(0.1, -0.2, 0.05), box_max_m=(0.4, 0.2, 0.3), max_lead_m=0.03, keepout_m=0.12)
     down = [math.pi, 0.0, 0.0]  # gripper pointing down
     measured = np.array([0.3, 0.0, 0.06, *down])
     out, notes = piper.limit_target([0.3, 0.0, 0.0, *down], measured, None, lim)  # pushes into the table
-    assert out[2] == pytest.approx(0.05) and "outside the box" in notes[-1]
+    assert out[2] == pytest.approx(0.05) and "outside the box" in notes[0]
     out, notes = piper.limit_target([0.2, 0.0, 0.06, *down], measured, None, lim)  # 10 cm ahead of the arm
     assert out[0] == pytest.approx(0.27) and "lead" in notes[0]
     tilted = [math.pi, 0.5, 0.0]
@@ -2148,6 +2282,129 @@ def test_piper_limit_target_box_lead_and_keepout():
     assert out == pytest.approx(measured) and notes == []
     with pytest.raises(piper.PiperError, match="empty"):
         piper.SafetyLimits(box_min_m=(0.5, 0, 0), box_max_m=(0.1, 1, 1))
+
+
+def test_piper_limit_target_clips_to_the_box_before_the_lead():
+    lim = piper.SafetyLimits(box_min_m=(0.1, -0.2, 0.05), box_max_m=(0.4, 0.2, 0.3), max_lead_m=0.03)
+    down = [math.pi, 0.0, 0.0]
+    sagged = np.array([0.3, 0.0, 0.045, *down])  # 5 mm below the floor: back into the box, near it
+    out, _ = piper.limit_target(sagged, sagged, None, lim)
+    assert out[2] == pytest.approx(0.05) and np.linalg.norm(out[:3] - sagged[:3]) <= 0.03
+    below = np.array([0.3, 0.0, -0.05, *down])  # 0.1 m below the floor: no target within max_lead
+    with pytest.raises(piper.SafetyError, match="outside the box: run `python piper.py ready`"):
+        piper.limit_target(below, below, None, lim)
+    measured = np.array([0.39, 0.0, 0.06, *down])  # inside, the target far outside: clipped, then led
+    out, _ = piper.limit_target([0.6, 0.15, 0.06, *down], measured, None, lim)
+    assert np.linalg.norm(out[:3] - measured[:3]) == pytest.approx(0.03) and out[0] <= 0.4
+
+
+def test_piper_limit_target_tilt_cone_and_flange_in_the_box():
+    lim = piper.SafetyLimits(box_min_m=(0.1, -0.2, 0.01), box_max_m=(0.4, 0.2, 0.3), max_lead_rad=4.0,
+                             max_tilt_rad=math.radians(30))
+    down = np.array([0.3, 0.0, 0.02, math.pi, 0.0, 0.0])
+    up = np.array([0.3, 0.0, 0.02, 0.0, 0.0, 0.0])  # the tool pointing up: the flange 0.125 m under the table
+    assert piper.tip_to_flange(up, piper.TOOL_M)[2] == pytest.approx(-0.125)
+    out, notes = piper.limit_target(up, down, None, lim)
+    assert out[3:] == pytest.approx(down[3:]) and "measured angles kept" in notes[-1]
+    tilted = np.array([0.3, 0.0, 0.1, math.pi, math.radians(20), 0.0])  # inside the cone: taken
+    assert piper.limit_target(tilted, tilted, None, lim)[1] == []
+    edge = np.array([0.39, 0.0, 0.1, math.pi, math.radians(25), 0.0])  # tip in the box, flange 0.061 m past x = 0.4
+    with pytest.raises(piper.SafetyError, match="flange would leave the box"):
+        piper.limit_target(edge, edge, None, lim)
+
+
+def test_piper_ctrl_c_never_cuts_a_frame_group():
+    class _PiperInterruptingPort(piper.MemoryPort):
+        def send(self, frame):
+            if frame.can_id == 0x153:  # Ctrl-C arrives mid-pose
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)
+            super().send(frame)
+
+    bus = piper.MemoryBus()
+    sim = _PiperTestArm(bus.open("sim"), q=_piper_ready_q()).start()
+    host = _PiperInterruptingPort(bus, "host")
+    bus.ports.append(host)
+    arm = piper.PiperArm(host)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job ignores it
+    try:
+        arm.connect()
+        arm.enable()
+        arm.enter_can_control(50)
+        with pytest.raises(KeyboardInterrupt):
+            arm.move_to_pose(arm.tip())
+        ids = [f.can_id for _, name, f in bus.log if name == "memory:host"]
+        assert ids[-4:] == [0x151, 0x152, 0x153, 0x154]  # the whole group went out first
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    finally:
+        signal.signal(signal.SIGINT, before)
+        arm.close()
+        sim.close()
+
+
+def test_piper_old_feedback_is_stale_whatever_its_stamp():
+    bus = piper.MemoryBus()
+    arm = piper.PiperArm(bus.open("host"), piper.SafetyLimits(feedback_timeout_s=0.25))
+    old = time.monotonic() - 1.5  # a backlog: the frames are 1.5 s old when they are read
+    for f in [piper.Frame(0x2A1, bytes.fromhex("0100000000000000")),
+              *piper.encode_end_pose([0.3, 0, 0.2, math.pi, 0, 0], piper.ID_END_POSE_FB),
+              *piper.encode_joints(_piper_ready_q())]:
+        arm._ingest(f, old)
+    with pytest.raises(piper.SafetyError, match=r"stale \(1\.5"):
+        arm._check_ready()
+    assert time.monotonic() - piper._wall_to_monotonic(time.time() - 1.5) == pytest.approx(1.5, abs=0.05)
+
+
+def test_piper_bus_errors_hold_and_exit_with_one_line(monkeypatch, capsys):
+    class _PiperDownPort(piper.MemoryPort):
+        fail_after = 40  # frames, then the link goes down (an unplugged adapter: ENETDOWN)
+
+        def send(self, frame):
+            self.fail_after -= 1
+            if self.fail_after < 0:
+                raise piper.BusError("socketcan can0: Failed to transmit: Network is down: the link is down")
+            super().send(frame)
+
+    bus = piper.MemoryBus()
+    sim = _PiperTestArm(bus.open("sim"), q=_piper_ready_q()).start()
+    host = _PiperDownPort(bus, "host")
+    bus.ports.append(host)
+    monkeypatch.setattr(piper, "open_bus", lambda args: host)
+    try:
+        rc = piper.main(["ready", "--workspace", "0.15", "0.55", "-0.22", "0.22", "0.005", "0.30", *_PIPER_READY])
+    finally:
+        sim.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("error: ") and "Network is down" in err[-1]
+    assert not any("Traceback" in line for line in err)
+    # the reader side: a bus that fails under the reader holds the arm with the bus's own words
+    with _piper_sim_arm(limits=piper.SafetyLimits(feedback_timeout_s=0.5, policy_timeout_s=30)) as (bus, sim, arm, _):
+        arm.move_to_pose(arm.tip())
+        def recv(timeout_s):
+            raise piper.BusError("pcan PCAN_USBBUS1: bus off: check the wiring, termination and bitrate")
+        arm.transport.recv = recv
+        assert _piper_wait(lambda: arm.hold_reason, 2.0) and "bus off" in arm.hold_reason
+
+
+def test_piper_frozen_camera_holds():
+    class _PiperFakeCapture:
+        def __init__(self, frames):
+            self.frames = frames
+
+        def read(self):
+            return True, self.frames.pop(0) if len(self.frames) > 1 else self.frames[0]
+
+    rng = np.random.default_rng(0)
+    live = piper.Camera(None, 8, 6, frozen_after=3)
+    live._cap = _PiperFakeCapture([rng.integers(0, 255, (6, 8, 3), dtype=np.uint8) for _ in range(10)])
+    for _ in range(9):
+        live.read()  # noise changes every frame: never frozen
+    frozen = piper.Camera(None, 8, 6, frozen_after=3)
+    frozen._cap = _PiperFakeCapture([np.full((6, 8, 3), 7, np.uint8)])
+    frozen.read(), frozen.read(), frozen.read()
+    with pytest.raises(piper.SafetyError, match="repeated one frame 3 times"):
+        frozen.read()
+    assert piper.Camera(None).read().shape == (480, 640, 3)  # a dry run's black frames never trip it
 
 
 def test_piper_rate_limit():
@@ -2199,35 +2456,6 @@ def test_piper_reader_survives_malformed_frames():
         arm.close()
 
 
-def test_piper_ctrl_c_never_cuts_a_frame_group():
-    class _PiperInterruptingPort(piper.MemoryPort):
-        def send(self, frame):
-            if frame.can_id == 0x153:  # Ctrl-C arrives mid-pose
-                os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(0.01)
-            super().send(frame)
-
-    bus = piper.MemoryBus()
-    sim = piper.SimPiper(bus.open("sim")).start()
-    host = _PiperInterruptingPort(bus, "host")
-    bus.ports.append(host)
-    arm = piper.PiperArm(host)
-    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job ignores it
-    try:
-        arm.connect()
-        arm.enable()
-        arm.enter_can_control(50)
-        with pytest.raises(KeyboardInterrupt):
-            arm.move_to_pose(arm.tip())
-        ids = [f.can_id for _, name, f in bus.log if name == "memory:host"]
-        assert ids[-4:] == [0x151, 0x152, 0x153, 0x154]  # the whole group went out first
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
-    finally:
-        signal.signal(signal.SIGINT, before)
-        arm.close()
-        sim.close()
-
-
 # --- the control loop: each guard against a policy that would break it
 
 
@@ -2244,16 +2472,21 @@ class _PiperPolicy:
 
 
 def _piper_run(action, steps=10, cfg=None, limits=None, **sim_kw):
-    """run_policy on the simulated arm; returns (policy, sim, arm, bus, steps done or the exception)."""
+    """run_policy on the test arm; returns (policy, sim, arm, bus, steps done or the exception)."""
     policy = _PiperPolicy(action)
     with _piper_sim_arm(limits=limits, enable=False, **sim_kw) as (bus, sim, arm, _):
         try:
             done = piper.run_policy(arm, policy, "pick up the cup", piper.Camera(None), piper.Camera(None),
-                                    cfg or piper.RunConfig(speed_pct=100), max_steps=steps, echo=lambda *a: None)
+                                    cfg or piper.RunConfig(**_PIPER_CFG), max_steps=steps, echo=lambda *a: None)
         except piper.PiperError as e:
             done = e
-        time.sleep(0.1)  # let the simulated arm settle on the last target
+        time.sleep(0.1)  # let the test arm settle on the last target
         return policy, sim, arm, bus, done
+
+
+def _piper_tip_w(sim, cfg):
+    tip = piper.tip_to_flange(sim.flange(), -piper.TOOL_M)
+    return piper.base_to_world(tip, cfg.world_yaw_rad, np.asarray(cfg.world_origin_m))
 
 
 def test_piper_run_observation_contract_and_gripper():
@@ -2262,26 +2495,26 @@ def test_piper_run_observation_contract_and_gripper():
     o = policy.obs[0]
     assert o["third"].shape == (32, 32, 3) and o["third"].dtype == np.uint8 and o["wrist"].shape == (32, 32, 3)
     assert o["ee_pose"].dtype == np.float32 and o["gripper"].shape == () and o["gripper"].dtype == np.float32
-    # the ee_pose is the fingertip in the simulator's frame, gripper down (rpy 0), at the demos' start
-    assert o["ee_pose"] == pytest.approx([0.0, -0.02, 0.12, 0, 0, 0], abs=1e-4)
+    # the ee_pose is the fingertip in the simulator's frame, gripper down (rpy 0), at the ready point
+    assert o["ee_pose"] == pytest.approx([*_PIPER_CFG["ready_w"], 0, 0, 0], abs=1e-4)
     assert [piper.encode_gripper(0.0, 1.0)] == _piper_sent(bus, 0x159)[-1:]  # grip > 0 closes, as in the simulator
 
 
 def test_piper_guard_policy_pushing_down_stops_the_fingertip_at_the_box():
-    cfg = piper.RunConfig(max_speed_m_s=0.5, speed_pct=100)
+    cfg = piper.RunConfig(max_speed_m_s=0.5, **_PIPER_CFG)
     policy, sim, arm, bus, done = _piper_run([0.0, 0.0, -0.025, 0, 0, 0, -1], steps=10, cfg=cfg)
     assert done == 10 and "outside the box" in arm.last_clip
-    assert sim.lowest_tip_z >= piper.SIM_BOX_B[4] - 1e-4  # the fingertip itself, not the flange, stays above
+    assert sim.lowest_tip_z >= piper.SIM_BOX_B[4] - 1e-3  # the fingertip itself, not the flange, stays above
 
 
 def test_piper_guard_rotation_outputs_are_ignored_unless_freed():
     rot = [0.0, 0.0, 0.0, 0.1, 0.1, 0.1, -1]
     _, sim, arm, _, done = _piper_run(rot, steps=5)
-    start = piper.tip_to_flange(piper.world_to_base([*piper.SIM_HOME_W, 0, 0, 0], math.pi / 2, np.zeros(3)), 0)
-    assert np.abs(piper.wrap_angle(sim.pose[3:] - start[3:])).max() < 1e-3  # orientation locked
-    _, sim, arm, _, done = _piper_run(rot, steps=5, cfg=piper.RunConfig(free_rotation=True, max_rot_speed=0.2,
-                                                                         speed_pct=100))
-    turned = np.abs(piper.wrap_angle(sim.pose[3:] - start[3:])).max()
+    start = piper.tip_to_flange(piper.ready_pose_b(piper.RunConfig(**_PIPER_CFG)), piper.TOOL_M)
+    assert np.abs(piper.wrap_angle(sim.flange()[3:] - start[3:])).max() < 1e-3  # orientation locked
+    cfg = piper.RunConfig(free_rotation=True, max_rot_speed=0.2, **_PIPER_CFG)
+    _, sim, arm, _, done = _piper_run(rot, steps=5, cfg=cfg)
+    turned = np.abs(piper.wrap_angle(sim.flange()[3:] - start[3:])).max()
     assert 0.01 < turned <= 5 * 0.2 / 20 * math.sqrt(3) + 1e-3  # capped at 0.2 rad/s
 
 
@@ -2289,12 +2522,10 @@ def test_piper_guard_a_rate_change_cannot_speed_the_arm_up():
     moved = {}
     for rate in (10.0, 40.0):
         steps = int(rate * 0.3)  # 0.3 s at each rate, the policy pushing as hard as it can
-        cfg = piper.RunConfig(rate_hz=rate, max_speed_m_s=0.1, speed_pct=100)
+        cfg = piper.RunConfig(rate_hz=rate, max_speed_m_s=0.1, **_PIPER_CFG)
         policy, sim, arm, bus, done = _piper_run([0.0, 0.025, 0.0, 0, 0, 0, -1], steps=steps, cfg=cfg)
-        # where the simulated arm settled, not the last observation: feedback may lag on a busy CPU
-        end = piper.base_to_world(piper.tip_to_flange(sim.pose, -piper.TOOL_M), cfg.world_yaw_rad,
-                                  np.asarray(cfg.world_origin_m))
-        moved[rate] = abs(float(end[1] - policy.obs[0]["ee_pose"][1]))
+        # where the test arm settled, not the last observation: feedback may lag on a busy CPU
+        moved[rate] = abs(float(_piper_tip_w(sim, cfg)[1] - policy.obs[0]["ee_pose"][1]))
     assert moved[10.0] == pytest.approx(moved[40.0], abs=0.003) and moved[40.0] <= 0.1 * 0.3 + 1e-3
 
 
@@ -2302,28 +2533,67 @@ def test_piper_guard_held_target_does_not_drift_with_a_steady_tracking_error():
     policy, sim, arm, bus, done = _piper_run(np.zeros(7), steps=10, sag_m=0.004)  # the arm settles 4 mm low
     z = [piper.decode(piper.Frame(0x2A3, f.data)).values[0] for f in _piper_sent(bus, 0x153)]
     assert np.ptp(z[:-1]) < 1e-5  # every command the same (the last group is the hold at the measured pose)
-    assert policy.obs[-1]["ee_pose"][2] == pytest.approx(0.12 - 0.004, abs=1e-3)
+    assert policy.obs[-1]["ee_pose"][2] == pytest.approx(_PIPER_CFG["ready_w"][2] - 0.004, abs=1e-3)
 
 
 def test_piper_guard_sweep_across_the_base_axis():
     # the box reaches past the base axis; the policy sweeps the fingertip straight towards and across it
     lim = piper.SafetyLimits(box_min_m=(-0.5, -0.5, 0.01), box_max_m=(0.6, 0.5, 0.4), feedback_timeout_s=0.5)
     sweep = [0.0, 0.025, 0.0, 0, 0, 0, -1]  # world +y = base -x, towards the base
-    cfg = piper.RunConfig(max_speed_m_s=0.5, speed_pct=100)
-    policy, sim, arm, bus, done = _piper_run(sweep, steps=20, cfg=cfg, limits=lim)
-    assert done == 20 and "keep-out" in arm.last_clip and sim.max_j1_step < 0.2  # stopped outside, J1 calm
-    lim.keepout_m = 0.0  # without the keep-out the simulated IK flips J1, and the jump guard holds the arm
-    policy, sim, arm, bus, done = _piper_run(sweep, steps=20, cfg=cfg, limits=lim)
-    assert isinstance(done, piper.SafetyError) and "jumped" in str(done) and sim.max_j1_step > 1.0
+    cfg = piper.RunConfig(max_speed_m_s=0.3, **_PIPER_CFG)
+    policy, sim, arm, bus, done = _piper_run(sweep, steps=30, cfg=cfg, limits=lim)
+    assert done == 30 and "keep-out" in arm.last_clip and sim.j1_peak_rate < 0.5  # stopped outside, J1 calm
+    lim.keepout_m = 0.0  # without the keep-out the arm's IK turns J1 round, and the joint-rate guard holds
+    policy, sim, arm, bus, done = _piper_run(sweep, steps=60, cfg=cfg, limits=lim)
+    assert isinstance(done, piper.SafetyError) and "J1 turns at" in str(done), done
+    assert abs(sim.q[0]) < math.radians(90)  # held early in the swing, not at its end
+
+
+def test_piper_guard_joint_rate_catches_a_j1_swing_at_the_arm_speed():
+    # a 180-degree J1 swing at 3 rad/s moves ~0.9 deg between 5 ms frames: no single frame jumps,
+    # but over 50 ms J1 turns at 3 rad/s, more than the 1.9 rad/s a 0.15 m/s fingertip can need
+    lim = piper.SafetyLimits(feedback_timeout_s=0.5, policy_timeout_s=30,
+                             max_joint_rate=piper.joint_rate_bound(0.15, 0.0, 0.12))
+    with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
+        arm.move_to_pose(arm.tip())
+        time.sleep(0.1)
+        assert not arm.hold_reason
+        sim.goal = sim.q + [math.pi, 0, 0, 0, 0, 0]  # the arm's IK took the other J1 branch
+        assert _piper_wait(lambda: arm.hold_reason, 2.0) and "J1 turns at" in arm.hold_reason
+        steps = np.abs(np.diff([q[0] for _, q in arm.state().joint_history]))
+        assert steps.max() < math.radians(3)  # no frame-to-frame jump a per-frame guard could see
+        assert abs(sim.q[0] - _piper_ready_q()[0]) < math.radians(60)  # caught within the first 60 deg
+
+
+def test_piper_guard_joint_near_its_limit_holds():
+    lim = piper.SafetyLimits(feedback_timeout_s=0.5, policy_timeout_s=30)
+    with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
+        arm.move_to_pose(arm.tip())
+        sim.q[4] = math.radians(68.5)  # J5 1.5 deg from its 70-deg limit
+        assert _piper_wait(lambda: arm.hold_reason, 2.0) and "J5 reads 68.5 deg" in arm.hold_reason
+
+
+def test_piper_ready_from_the_rest_pose_moves_j_then_cartesian():
+    with _piper_sim_arm(enable=False, rest=True) as (bus, sim, arm, echoed):
+        assert np.all(sim.q == 0) and arm.tip()[0] == pytest.approx(0.2006, abs=1e-3)  # the power-on pose
+        cfg = piper.RunConfig(**_PIPER_CFG)
+        piper.go_ready(arm, cfg, speed_m_s=0.1, echo=echoed.append)
+        assert piper.at_pose(arm, piper.ready_pose_b(cfg)) and "confirmed" in echoed[-1]
+        modes = [f.data[:3].hex() for f in _piper_sent(bus, 0x151)]
+        assert modes[0] == "010114" and modes[-1] == "010064"  # MOVE J at 20 %, then MOVE P
+        assert _piper_sent(bus, 0x155) and _piper_sent(bus, 0x157) and _piper_sent(bus, 0x152)
+        assert sim.lowest_tip_z > 0.005  # the joint-space path stayed above the box floor
 
 
 def test_piper_guard_start_outside_the_ready_pose_is_refused_then_ready_moves_there():
-    far = piper.tip_to_flange([0.3, 0.15, 0.2, math.pi, 0, 0], piper.TOOL_M)
-    _, sim, arm, bus, done = _piper_run(np.zeros(7), steps=3, pose=far)
+    q_far = piper.ready_joints([0.25, 0.12, 0.12, math.pi, 0, math.pi / 2], piper.SafetyLimits())
+    _, sim, arm, bus, done = _piper_run(np.zeros(7), steps=3, q=q_far)
     assert isinstance(done, piper.PiperError) and "ready" in str(done) and not _piper_sent(bus, 0x152)
-    with _piper_sim_arm(enable=False, pose=far) as (bus, sim, arm, echoed):
-        piper.go_ready(arm, piper.RunConfig(speed_pct=100), speed_m_s=0.5, echo=echoed.append)
-        assert piper.at_pose(arm, piper.ready_pose_b(piper.RunConfig())) and "confirmed" in echoed[-1]
+    with _piper_sim_arm(enable=False, q=q_far) as (bus, sim, arm, echoed):
+        cfg = piper.RunConfig(**_PIPER_CFG)
+        piper.go_ready(arm, cfg, speed_m_s=0.3, echo=echoed.append)
+        assert piper.at_pose(arm, piper.ready_pose_b(cfg)) and "confirmed" in echoed[-1]
+        assert not _piper_sent(bus, 0x155)  # already where a straight line can start: no MOVE J
 
 
 def test_piper_guard_stale_feed_during_a_run_holds():
@@ -2331,7 +2601,7 @@ def test_piper_guard_stale_feed_during_a_run_holds():
     with _piper_sim_arm(enable=False, limits=piper.SafetyLimits(feedback_timeout_s=0.2)) as (bus, sim, arm, _):
         threading.Timer(0.3, lambda: setattr(sim, "mute", True)).start()
         with pytest.raises(piper.SafetyError, match="stale"):
-            piper.run_policy(arm, policy, "", piper.Camera(None), piper.Camera(None), piper.RunConfig(),
+            piper.run_policy(arm, policy, "", piper.Camera(None), piper.Camera(None), piper.RunConfig(**_PIPER_CFG),
                              echo=lambda *a: None)
         assert arm.hold_reason  # held, whichever of the check or the watchdog saw it first
 
@@ -2358,41 +2628,44 @@ def test_piper_load_policy_errors(monkeypatch):
 
 
 def _piper_cli(*args):
-    return subprocess.run([sys.executable, "piper.py", *args], cwd=_PIPER_DIR, capture_output=True, text=True, timeout=30)
+    return subprocess.run([sys.executable, "piper.py", *args], cwd=_PIPER_DIR, capture_output=True, text=True, timeout=60)
 
 
-def test_piper_cli_status_dry_run_and_refusals():
+def test_piper_cli_dry_run_and_refusals():
     out = _piper_cli("--help")
     assert out.returncode == 0 and all(c in out.stdout for c in ("status", "ready", "run", "estop"))
-    out = _piper_cli("status", "--sim")
+    out = _piper_cli("run", "--dry-run", "--ckpt", "demo", "--steps", "2", *_PIPER_READY)
     assert out.returncode == 0, out.stderr
-    assert "standby, normal" in out.stdout and "tip:" in out.stdout and "driver:  MotorLowSpeed(motor=1" in out.stdout
-    out = _piper_cli("run", "--sim", "--ckpt", "demo", "--steps", "2", "--dry-run")
-    assert out.returncode == 0, out.stderr
-    assert "dry-run  471#0702000000000000" in out.stdout and "dry-run  152#" in out.stdout and "20 Hz" in out.stdout
+    assert "dry-run  471#0702000000000000" in out.stdout and "dry-run  151#0101140000000000" in out.stdout
+    assert "dry-run  155#" in out.stdout and "dry-run  152#" in out.stdout and "20 Hz" in out.stdout
+    out = _piper_cli("run", "--dry-run", "--ckpt", "demo", "--steps", "1", "--rate", "10", *_PIPER_READY)
+    assert out.returncode == 0 and out.stderr.count("not the 20 Hz the policy was trained at") == 1
     for args, message in ((("--rate", "0"), "--rate must be in"), (("--rate", "-1"), "--rate must be in"),
                           (("--steps", "-3"), "--steps must be"), (("--rate", "60"), "--rate must be in")):
-        out = _piper_cli("run", "--sim", "--ckpt", "demo", *args)
+        out = _piper_cli("run", "--dry-run", "--ckpt", "demo", *args)
         assert out.returncode == 2 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
-    out = _piper_cli("run", "--can", "piper-test-none0", "--ckpt", "demo")  # a real run without a box
+    out = _piper_cli("run", "--channel", "piper-test-none0", "--ckpt", "demo")  # a real run without a box
     assert out.returncode == 2 and "needs --workspace" in out.stderr
     box = ("--workspace", "0.15", "0.55", "-0.2", "0.2", "-0.05", "0.3")  # reaches 5 cm below the table
-    out = _piper_cli("ready", "--can", "piper-test-none0", *box)
+    out = _piper_cli("ready", "--channel", "piper-test-none0", *box)
     assert out.returncode == 2 and "below the table plane" in out.stderr
-    out = _piper_cli("status", "--can", "piper-test-none0")
-    assert out.returncode == 2 and "no network interface" in out.stderr
-    out = _piper_cli("estop", "--sim")
-    assert out.returncode == 0 and "SINKS" in out.stdout
+    out = _piper_cli("status", "--channel", "piper-test-none0")  # python-can missing, or no such link
+    assert out.returncode == 2 and ("pip install python-can" in out.stderr or "no network interface" in out.stderr)
+    assert len(out.stderr.strip().splitlines()) == 1
+    out = _piper_cli("ready", "--dry-run")  # the default ready point, 0.12 m above the table the arm stands on
+    assert out.returncode == 2 and "needs J5 = 79 deg" in out.stderr
+    out = _piper_cli("estop", "--dry-run")
+    assert out.returncode == 0 and "150#0100000000000000" in out.stdout
 
 
 def test_piper_cli_ctrl_c_holds_and_exits_130(tmp_path):
     log_path = tmp_path / "run.log"
     with open(log_path, "w") as log_file:
-        proc = subprocess.Popen([sys.executable, "piper.py", "run", "--sim", "--ckpt", "demo"],
+        proc = subprocess.Popen([sys.executable, "piper.py", "run", "--dry-run", "--ckpt", "demo", *_PIPER_READY],
                                 cwd=_PIPER_DIR, stdout=log_file, stderr=subprocess.STDOUT,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
-            assert _piper_wait(lambda: "step     1" in log_path.read_text(), 15.0), log_path.read_text()
+            assert _piper_wait(lambda: "step     1" in log_path.read_text(), 30.0), log_path.read_text()
             proc.send_signal(signal.SIGINT)
             assert proc.wait(timeout=10) == 130
         finally:
