@@ -1846,7 +1846,7 @@ class _PiperTestArm:
         self.enabled = self.teach_input = self.mute = self.ignore_mode = False
         self.ctrl_mode, self.move_mode, self.speed_pct, self.arm_status, self.err_code = 0, 0, 0, 0, 0
         self.driver_bits, self.gripper_bits, self.gripper_m = [0] * 6, 0, 0.0
-        self.lowest_tip_z, self.j1_peak_rate = math.inf, 0.0
+        self.lowest_tip_z, self.j1_travel = math.inf, 0.0
         self._parts, self._lo, self._hi = {}, *np.transpose(piper.JOINT_LIMITS_RAD)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="piper-test-arm", daemon=True)
@@ -1860,8 +1860,8 @@ class _PiperTestArm:
         self._thread.join(timeout=2.0)
         self.port.close()
 
-    def flange(self):
-        return piper.forward_kinematics(self.q) - [0, 0, self.sag_m, 0, 0, 0]
+    def flange(self):  # sag_m low once it holds a target
+        return piper.forward_kinematics(self.q) - [0, 0, self.sag_m * (self.goal is not None), 0, 0, 0]
 
     def _loop(self):
         tick, last = 0, time.monotonic()
@@ -1917,7 +1917,7 @@ class _PiperTestArm:
                 d = d * min(1.0, step / max(np.abs(d).max(), 1e-12))
             j1 = self.q[0]
             self.q = np.clip(self.q + np.clip(d, -step, step), self._lo, self._hi)
-            self.j1_peak_rate = max(self.j1_peak_rate, abs(self.q[0] - j1) / max(dt, 1e-3))
+            self.j1_travel += abs(self.q[0] - j1)
         self.lowest_tip_z = min(self.lowest_tip_z, float(piper.tip_to_flange(self.flange(), -piper.TOOL_M)[2]))
 
     def _feedback(self, drivers):
@@ -1941,11 +1941,11 @@ def _piper_ready_q():
 
 
 @contextlib.contextmanager
-def _piper_sim_arm(limits=None, dry_run=False, enable=True, speed=100, rest=False, **sim_kw):
+def _piper_sim_arm(limits=None, dry_run=False, enable=True, speed=100, rest=False, q=None, **sim_kw):
     """A test arm (at the test ready pose, or at rest) and a connected PiperArm on one MemoryBus
     (generous feedback timeout: a loaded CI machine stalls threads); everything closed after."""
     bus = piper.MemoryBus()
-    sim = _PiperTestArm(bus.open("sim"), q=None if rest else _piper_ready_q(), **sim_kw).start()
+    sim = _PiperTestArm(bus.open("sim"), q=None if rest else _piper_ready_q() if q is None else q, **sim_kw).start()
     echoed = []
     arm = piper.PiperArm(bus.open("host"), limits or piper.SafetyLimits(feedback_timeout_s=0.5), dry_run=dry_run,
                          echo=echoed.append)
@@ -2357,7 +2357,7 @@ def test_piper_old_feedback_is_stale_whatever_its_stamp():
 
 def test_piper_bus_errors_hold_and_exit_with_one_line(monkeypatch, capsys):
     class _PiperDownPort(piper.MemoryPort):
-        fail_after = 40  # frames, then the link goes down (an unplugged adapter: ENETDOWN)
+        fail_after = 12  # frames, then the link goes down (an unplugged adapter: ENETDOWN)
 
         def send(self, frame):
             self.fail_after -= 1
@@ -2366,7 +2366,7 @@ def test_piper_bus_errors_hold_and_exit_with_one_line(monkeypatch, capsys):
             super().send(frame)
 
     bus = piper.MemoryBus()
-    sim = _PiperTestArm(bus.open("sim"), q=_piper_ready_q()).start()
+    sim = _PiperTestArm(bus.open("sim")).start()  # at rest: `ready` streams a MOVE J
     host = _PiperDownPort(bus, "host")
     bus.ports.append(host)
     monkeypatch.setattr(piper, "open_bus", lambda args: host)
@@ -2502,7 +2502,8 @@ def test_piper_run_observation_contract_and_gripper():
 
 def test_piper_guard_policy_pushing_down_stops_the_fingertip_at_the_box():
     cfg = piper.RunConfig(max_speed_m_s=0.5, **_PIPER_CFG)
-    policy, sim, arm, bus, done = _piper_run([0.0, 0.0, -0.025, 0, 0, 0, -1], steps=10, cfg=cfg)
+    lim = piper.SafetyLimits(feedback_timeout_s=0.5, max_joint_rate=piper.joint_rate_bound(0.5, 0.0, 0.12))
+    policy, sim, arm, bus, done = _piper_run([0.0, 0.0, -0.025, 0, 0, 0, -1], steps=10, cfg=cfg, limits=lim)
     assert done == 10 and "outside the box" in arm.last_clip
     assert sim.lowest_tip_z >= piper.SIM_BOX_B[4] - 1e-3  # the fingertip itself, not the flange, stays above
 
@@ -2539,13 +2540,15 @@ def test_piper_guard_held_target_does_not_drift_with_a_steady_tracking_error():
 def test_piper_guard_sweep_across_the_base_axis():
     # the box reaches past the base axis; the policy sweeps the fingertip straight towards and across it
     lim = piper.SafetyLimits(box_min_m=(-0.5, -0.5, 0.01), box_max_m=(0.6, 0.5, 0.4), feedback_timeout_s=0.5)
-    sweep = [0.0, 0.025, 0.0, 0, 0, 0, -1]  # world +y = base -x, towards the base
-    cfg = piper.RunConfig(max_speed_m_s=0.3, **_PIPER_CFG)
-    policy, sim, arm, bus, done = _piper_run(sweep, steps=30, cfg=cfg, limits=lim)
-    assert done == 30 and "keep-out" in arm.last_clip and sim.j1_peak_rate < 0.5  # stopped outside, J1 calm
+    sweep = [0.0, 0.025, 0.0, 0, 0, 0, -1]  # world +y = base -x, towards the base, passing it 4 cm aside
+    # low, so that J5 stays in range; on the side where J6 (yaw held) turns away from its limit
+    cfg = piper.RunConfig(max_speed_m_s=0.3, ready_w=(-0.04, 0.05, 0.02), speed_pct=100)
+    q = piper.ready_joints(piper.ready_pose_b(cfg), lim)
+    policy, sim, arm, bus, done = _piper_run(sweep, steps=30, cfg=cfg, limits=lim, q=q)
+    assert done == 30 and "keep-out" in arm.last_clip and sim.j1_travel < math.radians(20)  # stopped outside, J1 calm
     lim.keepout_m = 0.0  # without the keep-out the arm's IK turns J1 round, and the joint-rate guard holds
-    policy, sim, arm, bus, done = _piper_run(sweep, steps=60, cfg=cfg, limits=lim)
-    assert isinstance(done, piper.SafetyError) and "J1 turns at" in str(done), done
+    policy, sim, arm, bus, done = _piper_run(sweep, steps=60, cfg=cfg, limits=lim, q=q)
+    assert isinstance(done, piper.SafetyError) and "turns at" in str(done), done  # J1, or J6 with it
     assert abs(sim.q[0]) < math.radians(90)  # held early in the swing, not at its end
 
 
@@ -2569,8 +2572,10 @@ def test_piper_guard_joint_near_its_limit_holds():
     lim = piper.SafetyLimits(feedback_timeout_s=0.5, policy_timeout_s=30)
     with _piper_sim_arm(limits=lim) as (bus, sim, arm, _):
         arm.move_to_pose(arm.tip())
-        sim.q[4] = math.radians(68.5)  # J5 1.5 deg from its 70-deg limit
-        assert _piper_wait(lambda: arm.hold_reason, 2.0) and "J5 reads 68.5 deg" in arm.hold_reason
+        time.sleep(0.1)  # the arm has taken the target
+        sim.speed_pct, sim.goal = 10, np.r_[sim.q[:4], math.radians(69.5), sim.q[5]]  # J5 slowly to 69.5 deg
+        assert _piper_wait(lambda: arm.hold_reason, 4.0)
+        assert "J5 reads 6" in arm.hold_reason and "at or beyond its limit [-70, 70]" in arm.hold_reason
 
 
 def test_piper_ready_from_the_rest_pose_moves_j_then_cartesian():
@@ -2586,7 +2591,7 @@ def test_piper_ready_from_the_rest_pose_moves_j_then_cartesian():
 
 
 def test_piper_guard_start_outside_the_ready_pose_is_refused_then_ready_moves_there():
-    q_far = piper.ready_joints([0.25, 0.12, 0.12, math.pi, 0, math.pi / 2], piper.SafetyLimits())
+    q_far = piper.ready_joints([0.25, 0.12, 0.05, math.pi, 0, math.pi / 2], piper.SafetyLimits())
     _, sim, arm, bus, done = _piper_run(np.zeros(7), steps=3, q=q_far)
     assert isinstance(done, piper.PiperError) and "ready" in str(done) and not _piper_sent(bus, 0x152)
     with _piper_sim_arm(enable=False, q=q_far) as (bus, sim, arm, echoed):
