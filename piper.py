@@ -1,18 +1,19 @@
 """piper.py: drive a real AgileX PIPER arm over CAN with a trained AC-VLA policy, safely.
 
 The paper's real-world runs (Sec. 4.4) use a 6-DoF PIPER with a wrist and a third-person camera.
-This drives your own PIPER with the standard library and numpy (no vendor SDK, no ROS); the wire
-format follows AgileX's piper_sdk 0.6.2 (protocol "V2", firmware >= V1.5-2). Tests:
-`python -m pytest -q test_acvla.py -k piper`.
+This drives your own PIPER with numpy and python-can (no vendor SDK, no ROS); the wire format
+follows AgileX's piper_sdk 0.6.2 (protocol "V2", firmware >= V1.5-2). Tests:
+`python -m pytest -q test_acvla.py -k piper` (against a test arm with the sheet's joint limits).
 
-    python piper.py status --sim                               # CPU only, the simulated arm
-    python piper.py run --sim --ckpt demo --steps 40           # a built-in demo policy
-    python piper.py run --sim --ckpt demo --steps 3 --dry-run  # print the frames, send nothing
-    sudo ip link set can0 up type can bitrate 1000000          # the real arm, once per boot
-    python piper.py ready --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30
-    python piper.py run --can can0 --workspace 0.15 0.55 -0.22 0.22 0.01 0.30 --ckpt CKPT \\
+    python piper.py ready --dry-run --ready 0 0.05 0.06        # no arm: print the frames only
+    python piper.py run --dry-run --ckpt demo --steps 40 --ready 0 0.05 0.06  # a demo policy
+    pip install python-can                                     # the real arm (+ pyserial: slcan)
+    sudo ip link set can0 up type can bitrate 1000000          # socketcan, once per boot
+    python piper.py status                                     # --interface socketcan --channel can0
+    python piper.py ready --workspace 0.15 0.55 -0.22 0.22 0.01 0.30   # from the rest pose: MOVE J
+    python piper.py run --workspace 0.15 0.55 -0.22 0.22 0.01 0.30 --ckpt CKPT \\
         --instruction "put the banana on the plate" --third-cam /dev/video0 --wrist-cam /dev/video2
-    python piper.py estop --can can0       # from a second terminal: THE ARM SINKS, no hold
+    python piper.py estop                  # from a second terminal: THE ARM SINKS, no hold
 
 One control step, at the checkpoint's rate (20 Hz):
 
@@ -21,8 +22,9 @@ One control step, at the checkpoint's rate (20 Hz):
       -> held target: tip_w += a[:3], |step| <= max_speed / rate; rpy kept unless --free-rotation
       -> world -> base: tip_b = Rz(yaw) tip_w + origin, R_flange = Rz(yaw) R(rpy_w) Rx(pi)
       -> limit_target: within max_lead of the measured tip, in the box, wrist out of the keep-out
-      -> refused (the arm holds) on stale feedback, a joint beyond its limit or jumping, an error
-         state, drivers off, another commander; the watchdog holds on the same and on a stall
+      -> refused (the arm holds) on stale feedback, a joint near its limit or turning faster than
+         the motion needs, any fault bit, a bus error, drivers off, another commander, a frozen
+         camera; the watchdog holds on the same and on a stalled policy
       -> one group Ctrl-C cannot cut: 0x151 mode, 0x152-0x154 flange = tip - R z tool, 0x159
 
 Units: m, rad, N*m, s (time.monotonic()); the wire has 0.001 mm, 0.001 deg, 0.001 N*m, big-endian,
