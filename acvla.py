@@ -2430,14 +2430,12 @@ def with_subtask_column(table, rows: dict[int, list[dict]]):
 
 
 def write_lerobot_subtasks(folder: str | Path, out: str | Path, rows: dict[int, list[dict]]):
-    """Copy a LeRobot v3 folder to the new folder out, its data files rewritten (same rows, order
-    and row groups) with_subtask_column(rows), meta/info.json declaring it, videos/ and images/
-    hard-linked (copied across disks), the rest copied. Built in .out.partial beside out and
-    renamed at the end, so out is whole or absent; the source is only read."""
+    """Copy a LeRobot v3 folder to a new folder out: data files with_subtask_column(rows) (same
+    rows, order, row groups), info.json declaring it, videos/ and images/ hard-linked (copied
+    across disks), the rest copied; built in .out.partial, then renamed: out is whole or absent."""
     import shutil
     import pyarrow.parquet as pq
     src, out = Path(folder), Path(out)
-    check(not out.exists(), f"--write {out}", "already exists; remove it or name a new folder")
     check(src.resolve() not in out.resolve().parents, f"--write {out}", "is inside --lerobot")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.partial")
@@ -2568,10 +2566,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "or state:N (a command: > 0 closed; an opening: --gripper opening)")
     add_config_flags(q, AlignConfig)
     q.add_argument("--show", type=int, default=None, help="demo index for the timeline")
-    q.add_argument("--write", default=None, metavar="OUT", help="with --lerobot: write a copy to "
-                   "the new folder OUT, each frame's sub-task in language_persistent (LeRobot "
-                   "0.6+; its subtask rows replaced, other styles kept; an episode not aligned "
-                   "gets none); videos/, images/ hard-linked, the rest copied")
+    q.add_argument("--write", default=None, metavar="OUT", help="with --lerobot: a copy in the new "
+                   "folder OUT, sub-tasks in language_persistent (LeRobot 0.6+; subtask rows "
+                   "replaced, other styles kept); videos/, images/ hard-linked, the rest copied")
     llm_flags(q)
     q.set_defaults(func=cmd_align)
 
