@@ -1624,7 +1624,8 @@ class VLAPolicy(nn.Module):
                                     batch["tokens"], batch.get("mask_wrist"))
         return self.flow_loss(prefix, batch["actions"], generator)
 
-    def flow_loss(self, prefix: Prefix, A: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    def flow_loss(self, prefix: Prefix, A: torch.Tensor,
+                  generator: torch.Generator) -> torch.Tensor:
         """eq. 3 for actions A (B, H, D) -> scalar, averaged over batch, horizon and action dims
         (a constant rescale of ||.||^2)."""
         tau = sample_tau(A.shape[0], self.cfg, generator).to(A)  # (B,)
@@ -1793,7 +1794,7 @@ def subgoal_vectors(ds: DemoDataset) -> tuple[np.ndarray, np.ndarray]:
     vec, valid = np.zeros((len(ds.state), 2), np.float32), np.zeros(len(ds.state), bool)
     for a, b in ds.episodes:
         cmd = ds.actions[a:b, GRIPPER_DIM] > 0
-        change = np.flatnonzero(cmd[1:] != cmd[:-1]) + 1                 # first steps of a new command
+        change = np.flatnonzero(cmd[1:] != cmd[:-1]) + 1    # first steps of a new command
         nxt = np.searchsorted(change, np.arange(b - a), side="right")    # (T,) the next change
         ok = nxt < len(change)
         goal = ds.state[a + change[np.minimum(nxt, len(change) - 1)], :2] if len(change) else 0.0
@@ -1812,7 +1813,7 @@ class SubgoalLoss(nn.Module):
         super().__init__()
         self.model, self.weight = model, weight
         self.head = nn.Linear(model.cfg.width, 2)
-        nn.init.zeros_(self.head.weight)                      # draws nothing: the policy's init stays
+        nn.init.zeros_(self.head.weight)          # draws nothing: the policy's init stays
         nn.init.zeros_(self.head.bias)
 
     def forward(self, batch: dict, generator: torch.Generator) -> torch.Tensor:
@@ -2082,7 +2083,8 @@ def train(cfg: TrainConfig, decomposer: Decomposer | None = None, resume: bool =
                 rate = len(losses) / (time.time() - t_log)
                 eta = (cfg.steps - done) / rate
                 say(f"step {done:6d}/{cfg.steps}  loss {np.mean(losses):.4f}  {rate:.1f} steps/s "
-                    f"({rate * cfg.batch_size:.0f} samples/s)  ETA {eta // 60:.0f}m{eta % 60:02.0f}s")
+                    f"({rate * cfg.batch_size:.0f} samples/s)  "
+                    f"ETA {eta // 60:.0f}m{eta % 60:02.0f}s")
                 if logf:
                     logf.write(json.dumps({"step": done, "loss": float(np.mean(losses)),
                                            "lr": lr, "steps_per_s": rate}) + "\n")
@@ -2152,7 +2154,8 @@ class Policy:
         state = np.stack([np.r_[o["ee_pose"], o["gripper"]] for o in obs])  # (B, 7) raw
         check(third.shape[1:] == (self.image_size, self.image_size, 3) and third.dtype ==
               torch.uint8 and wrist.shape == third.shape, f"camera images {tuple(third.shape)}",
-              f"this policy reads uint8 ({self.image_size}, {self.image_size}, 3) from both cameras")
+              f"this policy reads uint8 ({self.image_size}, {self.image_size}, 3) from both "
+              "cameras")
         tokens = self.tokenizer.encode(instructions)                        # (B, L)
         check(tokens.shape[1] <= self.cfg.max_text_len, f"an instruction of {tokens.shape[1]} "
               f"words", f"this policy reads at most {self.cfg.max_text_len}")
@@ -2226,7 +2229,9 @@ def timeline(al: Alignment, eps: float, truth: np.ndarray | None = None, width: 
 
     def mark(t):
         span = range(t, t + w)
-        return "|" if any(u in span for u in used) else ":" if any(c in span for c in found) else " "
+        if any(u in span for u in used):
+            return "|"
+        return ":" if any(c in span for c in found) else " "
 
     lines = {
         "step": "".join(ruler[:len(cols)]),
@@ -2528,7 +2533,8 @@ def cmd_eval(args) -> int:
     out = Path(args.out) if args.out else Path(args.ckpt).with_name(
         "eval_paraphrased.json" if args.paraphrase else "eval.json")
     check(out.parent.is_dir(), f"--out {out}", f"the folder {out.parent} does not exist")
-    policy = load_policy(args.ckpt, pick_device(args.device), use_ema=not args.no_ema, exec_steps=args.exec_steps)
+    policy = load_policy(args.ckpt, pick_device(args.device), use_ema=not args.no_ema,
+                         exec_steps=args.exec_steps)
     res = evaluate_policy(policy, suites, args.episodes, seeds, paraphrased=args.paraphrase,
                           ckpt=str(args.ckpt))
     print_results(Path(args.ckpt).parent.name, res, out)

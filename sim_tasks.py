@@ -1,8 +1,8 @@
 """sim_tasks.py -- a MuJoCo pick-and-place benchmark with compositional (OOD) splits.
 
-LIBERO and LIBERO-OOD in miniature, small enough to train and evaluate on a laptop CPU. A floating
-parallel-jaw gripper (0-70 mm opening, like the AgileX PIPER's) is driven in end-effector space over
-a tabletop with coloured objects, receptacles (plate, bowl, tray, basket) and a wooden shelf.
+LIBERO and LIBERO-OOD in miniature, small enough for a laptop CPU: a floating parallel-jaw gripper
+(0-70 mm, like the AgileX PIPER's) in end-effector space over a table with objects, receptacles
+(plate, bowl, tray, basket, mat) and a wooden shelf.
 
 Suites mirror the paper's Table 1 (section 4.1): spatial, goal, object, long (in distribution),
 spatial_val / goal_val (for every choice) and spatial_ood / goal_ood (the test): recombinations
@@ -14,15 +14,14 @@ per-episode jitter, as in LIBERO; README ("The benchmark") has the splits.
     python sim_tasks.py demos --out data/demos --episodes 30     # scripted expert demos
     python sim_tasks.py bench                          # env steps/s, expert success, demo cost
 
-The evaluation harness at the end (rollout, evaluate, paraphrase) runs any policy with reset /
-act_batch / needs_images (BatchPolicy; acvla.Policy is one), its envs in parallel threads.
+The evaluation harness at the end (rollout, evaluate, paraphrase) runs any BatchPolicy (reset,
+act_batch, needs_images; acvla.Policy is one), its envs in parallel threads.
 
 Conventions (used everywhere in this project):
     positions in metres in the world frame (table top at z = 0, +y away from the front camera),
     angles in radians, roll-pitch-yaw (XYZ extrinsic); rpy = 0 is the gripper pointing down;
-    action (7,) = [dx, dy, dz, droll, dpitch, dyaw, grip]: a delta per control step (20 Hz), and
-    grip = GRIPPER_OPEN (-1) or GRIPPER_CLOSE (+1), LIBERO's polarity; values between are
-    thresholded at 0.
+    action (7,) = [dx, dy, dz, droll, dpitch, dyaw, grip]: a delta per control step (20 Hz);
+    grip = GRIPPER_OPEN (-1) or GRIPPER_CLOSE (+1), LIBERO's polarity, thresholded at 0.
 """
 from __future__ import annotations
 
@@ -916,11 +915,10 @@ def rollout(policy: BatchPolicy, task_id: str, seeds: list[int], parallel: int =
 
 
 def eval_episode_seeds(task: Task, episodes: int, seed: int = 0) -> list[int]:
-    """Episode seeds of one task under evaluation seed `seed`; never a demo seed (< 10^7). The
-    suite is in the seed, so spatial/0, spatial_val/0 and spatial_ood/0 draw other episodes."""
+    """Episode seeds of one task under evaluation seed `seed` (0-9), never a demo seed (< 10^7);
+    the suite is in them, so spatial/0, spatial_val/0 and spatial_ood/0 draw other episodes."""
     if episodes > 1000 or not 0 <= seed <= 9:
-        raise ValueError(f"{episodes} episodes per task, evaluation seed {seed}: at most 1000 "
-                         f"episodes, seeds 0..9")
+        raise ValueError(f"{episodes} episodes, evaluation seed {seed}: at most 1000, seeds 0..9")
     first = 10_000_000 + 1_000_000 * seed + 1000 * (100 * SUITES.index(task.suite) + task.index)
     return [first + i for i in range(episodes)]
 
@@ -1120,8 +1118,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    p = build_parser()
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         if args.cmd == "list":
             if args.json:
@@ -1130,7 +1127,8 @@ def main(argv=None) -> int:
                                       for t in TASKS[s]] for s in SUITES}, indent=1))
             else:
                 for s in SUITES:
-                    print(f"{s}  ({'in-distribution' if s in TRAIN_SUITES else 'OOD'}, scene {TASKS[s][0].scene})")
+                    split = "train" if s in TRAIN_SUITES else "val" if s in VAL_SUITES else "test"
+                    print(f"{s}  ({split}, scene {TASKS[s][0].scene})")
                     for t in TASKS[s]:
                         print(f"  {t.id:14s} {t.instruction}")
         elif args.cmd == "demos":
