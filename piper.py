@@ -43,7 +43,6 @@ import errno
 import logging
 import math
 import os
-import queue
 import signal
 import struct
 import sys
@@ -300,7 +299,7 @@ def decode(frame: Frame):
 
 
 # =================================================================================================
-# 3. Transports: python-can (the arm), in memory (tests, dry runs)
+# 3. Transports: python-can (the arm), none (dry runs)
 # =================================================================================================
 # A transport has .name, send(frame), close() and recv(timeout_s) -> (frame, arrival time in
 # time.monotonic() s) or None. The arrival time is the message's own (the kernel's, on SocketCAN),
@@ -378,45 +377,19 @@ class PythonCanBus:
         with contextlib.suppress(Exception):  # closing a bus that failed must not hide why
             self._bus.shutdown()
 
-# --- In memory (tests, dry runs)
-class MemoryBus:
-    """In-memory CAN: a frame one port sends reaches every other port (not itself); `log` keeps
-    the last frames as (monotonic time, sender name, frame)."""
 
-    def __init__(self):
-        self.ports, self.lock, self.log = [], threading.Lock(), deque(maxlen=20_000)
+class NoBus:
+    """--dry-run's transport: no bus at all, so nothing arrives (PiperArm assumes the arm)."""
+    name = "no bus"
 
-    def open(self, name: str = "port") -> MemoryPort:
-        port = MemoryPort(self, name)
-        with self.lock:
-            self.ports.append(port)
-        return port
+    def recv(self, timeout_s: float) -> None:
+        time.sleep(timeout_s)
 
-
-class MemoryPort:
-    """One node's connection to a MemoryBus; an unread port drops frames past 10,000."""
-
-    def __init__(self, bus: MemoryBus, name: str):
-        self.name, self.bus, self.queue = f"memory:{name}", bus, queue.Queue(maxsize=10_000)
-
-    def send(self, frame: Frame) -> None:
-        frame = Frame(frame.can_id, bytes(frame.data))
-        with self.bus.lock:
-            t = time.monotonic()
-            self.bus.log.append((t, self.name, frame))
-            for port in self.bus.ports:
-                if port is not self and not port.queue.full():
-                    port.queue.put_nowait((frame, t))
-
-    def recv(self, timeout_s: float) -> tuple[Frame, float] | None:
-        with contextlib.suppress(queue.Empty):
-            return self.queue.get(timeout=timeout_s) if timeout_s > 0 else self.queue.get_nowait()
-        return None
+    def send(self, frame: Frame) -> None:  # never called: a dry run prints its frames instead
+        pass
 
     def close(self) -> None:
-        with self.bus.lock:
-            if self in self.bus.ports:
-                self.bus.ports.remove(self)
+        pass
 
 
 # =================================================================================================
@@ -1220,7 +1193,7 @@ def run_policy(arm: PiperArm, policy, instruction: str, third_cam, wrist_cam, cf
 def open_bus(args):
     """The python-can bus the flags name; a dry run opens none (and so needs no arm)."""
     if args.dry_run:
-        return MemoryBus().open("dry-run")
+        return NoBus()
     return PythonCanBus(args.interface, args.channel)
 
 

@@ -1807,10 +1807,12 @@ def test_paraphrase_is_libero_other_phrasing_in_trained_words_and_evaluate_tells
 
 
 # ==============================================================================================
-# piper: codec, transports, simulated arm, safety
+# piper: codec, transports, the test arm, safety
 # ==============================================================================================
 import errno  # noqa: E402
+import queue  # noqa: E402
 import struct  # noqa: E402  (the test arm packs its own feedback)
+from collections import deque  # noqa: E402
 
 _PIPER_DIR = os.path.dirname(os.path.abspath(__file__))
 # A ready point the PIPER reaches with the gripper down (J5 61 deg): the default one, 0.12 m above
@@ -1829,8 +1831,49 @@ def _piper_wait(predicate, timeout_s=2.0):
         time.sleep(0.005)
 
 
+class _PiperMemoryBus:
+    """In-memory CAN: a frame one port sends reaches every other port (not itself); `log` keeps
+    the last frames as (monotonic time, sender name, frame)."""
+
+    def __init__(self):
+        self.ports, self.lock, self.log = [], threading.Lock(), deque(maxlen=20_000)
+
+    def open(self, name="port"):
+        port = _PiperMemoryPort(self, name)
+        with self.lock:
+            self.ports.append(port)
+        return port
+
+
+class _PiperMemoryPort:
+    """One node's connection to a _PiperMemoryBus (a piper transport); an unread port drops
+    frames past 10,000."""
+
+    def __init__(self, bus, name):
+        self.name, self.bus, self.queue = f"memory:{name}", bus, queue.Queue(maxsize=10_000)
+
+    def send(self, frame):
+        frame = piper.Frame(frame.can_id, bytes(frame.data))
+        with self.bus.lock:
+            t = time.monotonic()
+            self.bus.log.append((t, self.name, frame))
+            for port in self.bus.ports:
+                if port is not self and not port.queue.full():
+                    port.queue.put_nowait((frame, t))
+
+    def recv(self, timeout_s):
+        with contextlib.suppress(queue.Empty):
+            return self.queue.get(timeout=timeout_s) if timeout_s > 0 else self.queue.get_nowait()
+        return None
+
+    def close(self):
+        with self.bus.lock:
+            if self in self.bus.ports:
+                self.bus.ports.remove(self)
+
+
 class _PiperTestArm:
-    """The PIPER the tests drive, on a MemoryBus port, feedback at ~200 Hz. Its joints start at
+    """The PIPER the tests drive, on a memory bus port, feedback at ~200 Hz. Its joints start at
     the rest pose (all 0) unless q says otherwise, stay in the protocol sheet's limits and move
     at most MAX_JOINT_SPEED x the 0x151 speed % (3 rad/s at 100 %): in MOVE J all arrive together;
     in MOVE P each heads for the joints IK gives for the 0x152-0x154 target, J1 on the branch that
@@ -1942,9 +1985,9 @@ def _piper_ready_q():
 
 @contextlib.contextmanager
 def _piper_sim_arm(limits=None, dry_run=False, enable=True, speed=100, rest=False, q=None, **sim_kw):
-    """A test arm (at the test ready pose, or at rest) and a connected PiperArm on one MemoryBus
+    """A test arm (at the test ready pose, or at rest) and a connected PiperArm on one memory bus
     (generous feedback timeout: a loaded CI machine stalls threads); everything closed after."""
-    bus = piper.MemoryBus()
+    bus = _PiperMemoryBus()
     sim = _PiperTestArm(bus.open("sim"), q=None if rest else _piper_ready_q() if q is None else q, **sim_kw).start()
     echoed = []
     arm = piper.PiperArm(bus.open("host"), limits or piper.SafetyLimits(feedback_timeout_s=0.5), dry_run=dry_run,
@@ -2185,7 +2228,7 @@ def test_piper_python_can_bus(monkeypatch):
 
 
 def test_piper_memory_bus_does_not_echo():
-    bus = piper.MemoryBus()
+    bus = _PiperMemoryBus()
     a, b = bus.open("a"), bus.open("b")
     a.send(piper.encode_estop())
     assert b.recv(0.5)[0] == piper.encode_estop() and a.recv(0) is None
@@ -2314,14 +2357,14 @@ def test_piper_limit_target_tilt_cone_and_flange_in_the_box():
 
 
 def test_piper_ctrl_c_never_cuts_a_frame_group():
-    class _PiperInterruptingPort(piper.MemoryPort):
+    class _PiperInterruptingPort(_PiperMemoryPort):
         def send(self, frame):
             if frame.can_id == 0x153:  # Ctrl-C arrives mid-pose
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(0.01)
             super().send(frame)
 
-    bus = piper.MemoryBus()
+    bus = _PiperMemoryBus()
     sim = _PiperTestArm(bus.open("sim"), q=_piper_ready_q()).start()
     host = _PiperInterruptingPort(bus, "host")
     bus.ports.append(host)
@@ -2343,7 +2386,7 @@ def test_piper_ctrl_c_never_cuts_a_frame_group():
 
 
 def test_piper_old_feedback_is_stale_whatever_its_stamp():
-    bus = piper.MemoryBus()
+    bus = _PiperMemoryBus()
     arm = piper.PiperArm(bus.open("host"), piper.SafetyLimits(feedback_timeout_s=0.25))
     old = time.monotonic() - 1.5  # a backlog: the frames are 1.5 s old when they are read
     for f in [piper.Frame(0x2A1, bytes.fromhex("0100000000000000")),
@@ -2356,7 +2399,7 @@ def test_piper_old_feedback_is_stale_whatever_its_stamp():
 
 
 def test_piper_bus_errors_hold_and_exit_with_one_line(monkeypatch, capsys):
-    class _PiperDownPort(piper.MemoryPort):
+    class _PiperDownPort(_PiperMemoryPort):
         fail_after = 12  # frames, then the link goes down (an unplugged adapter: ENETDOWN)
 
         def send(self, frame):
@@ -2365,7 +2408,7 @@ def test_piper_bus_errors_hold_and_exit_with_one_line(monkeypatch, capsys):
                 raise piper.BusError("socketcan can0: Failed to transmit: Network is down: the link is down")
             super().send(frame)
 
-    bus = piper.MemoryBus()
+    bus = _PiperMemoryBus()
     sim = _PiperTestArm(bus.open("sim")).start()  # at rest: `ready` streams a MOVE J
     host = _PiperDownPort(bus, "host")
     bus.ports.append(host)
@@ -2447,7 +2490,7 @@ def test_piper_reader_survives_malformed_frames():
         n = arm.state().counts["decoded"]
         assert _piper_wait(lambda: arm.state().counts["decoded"] > n + 20)  # still reading
         assert all(t.is_alive() for t in arm._threads)
-    bus = piper.MemoryBus()
+    bus = _PiperMemoryBus()
     arm = piper.PiperArm(bus.open("host"))
     try:
         with pytest.raises(piper.PiperError, match="power.*1000000.*0x470"):
