@@ -362,14 +362,10 @@ class PythonCanBus:
             msg = self._bus.recv(timeout_s)
         except (self._can.CanError, OSError) as e:
             raise self._error(e) from e
-        if msg is None:
-            if self._bus.state == self._can.BusState.ERROR:  # bus off, where the adapter says so
-                raise BusError(f"{self.name}: bus off: check the wiring, termination and bitrate")
-            return None
-        if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
-            raise BusError(f"{self.name}: bus off (error frame): check the wiring, termination "
-                           "and bitrate")
-        if msg.is_error_frame or msg.is_remote_frame:
+        if (self._bus.state == self._can.BusState.ERROR if msg is None  # where the adapter says so
+                else msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF):  # an error frame
+            raise BusError(f"{self.name}: bus off: check the wiring, termination and bitrate")
+        if msg is None or msg.is_error_frame or msg.is_remote_frame:
             return None
         return Frame(msg.arbitration_id, bytes(msg.data)), _wall_to_monotonic(msg.timestamp)
 
