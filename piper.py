@@ -9,7 +9,7 @@ follows AgileX's piper_sdk 0.6.2 (protocol "V2", firmware >= V1.5-2). Tests:
     python piper.py run --dry-run --ckpt demo --steps 40 --ready 0 0.05 0.06  # a demo policy
     pip install python-can                                     # the real arm (+ pyserial: slcan)
     sudo ip link set can0 up type can bitrate 1000000          # socketcan, once per boot
-    python piper.py status                                     # --interface socketcan --channel can0
+    python piper.py status                                   # --interface socketcan --channel can0
     python piper.py ready --workspace 0.15 0.55 -0.22 0.22 0.01 0.30   # from the rest pose: MOVE J
     python piper.py run --workspace 0.15 0.55 -0.22 0.22 0.01 0.30 --ckpt CKPT \\
         --instruction "put the banana on the plate" --third-cam /dev/video0 --wrist-cam /dev/video2
@@ -447,7 +447,7 @@ def wrist_radius(tip_pose_b, tool_m: float) -> float:
 
 
 def tool_tilt(pose_b) -> float:
-    """Angle (rad) between the flange's tool axis (+z) and straight down: 0 with the gripper down."""
+    """Angle (rad) between the flange's tool axis (+z) and straight down: 0, the gripper down."""
     return float(math.acos(np.clip(-euler_to_matrix(*np.asarray(pose_b)[3:6])[2, 2], -1.0, 1.0)))
 
 
@@ -455,7 +455,8 @@ def forward_kinematics(q) -> np.ndarray:
     """(6,) joints J1..J6 rad -> (6,) flange pose, base frame (m, rad), by the SDK's DH."""
     t = np.eye(4)
     for (alpha, a, theta, d), qi in zip(DH, np.asarray(q, dtype=float)):
-        ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta + qi), math.sin(theta + qi)
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        ct, st = math.cos(theta + qi), math.sin(theta + qi)
         t = t @ np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d],
                           [st * sa, ct * sa, ca, ca * d], [0, 0, 0, 1]])
     return np.r_[t[:3, 3], matrix_to_euler(t[:3, :3])]
@@ -623,8 +624,9 @@ def joint_trouble(st: PiperState, limits: SafetyLimits, near_limits: bool) -> st
         rate = np.abs(q1 - q0) / (t1 - t0)
         j = int(np.argmax(rate))
         if rate[j] > limits.max_joint_rate:
-            return (f"J{j + 1} turns at {rate[j]:.2f} rad/s, more than the {limits.max_joint_rate:.2f}"
-                    " rad/s the commanded motion can need (the IK flipping J1?)")
+            return (f"J{j + 1} turns at {rate[j]:.2f} rad/s, more than the "
+                    f"{limits.max_joint_rate:.2f} rad/s the commanded motion can need (the IK "
+                    "flipping J1?)")
     for j, ((lo, hi), q) in enumerate(zip(JOINT_LIMITS_RAD, st.joints)):
         margin = limits.joint_margin_rad if near_limits else -0.02  # 0.02 rad of feedback noise
         if not lo + margin <= q <= hi - margin:
@@ -748,17 +750,18 @@ class PiperArm:
         """Dry run with no arm: feed each frame group back as if the arm were there at once (the
         target frames share their feedback's layout)."""
         now = time.monotonic()
-        relabel = dict(zip(ID_END_POSE + ID_JOINT_CTRL, ID_END_POSE_FB + ID_JOINTS_FB))
+        fed = dict(zip(ID_END_POSE + ID_JOINT_CTRL, ID_END_POSE_FB + ID_JOINTS_FB))
         for f in frames:
-            if f.can_id == ID_MODE:
-                self._ingest(Frame(ID_ARM_STATUS, bytes([*f.data[:1], 0, *f.data[1:2]]) + bytes(5)),
-                             now)
-            elif f.can_id in relabel:
-                self._ingest(Frame(relabel[f.can_id], f.data), now)
-        q, joint_move = self.state().joints, any(f.can_id in ID_JOINT_CTRL for f in frames)
-        driver = struct.pack(">HhbBH", 240, 30, 30, ENABLED_BIT, 0)  # 24 V, 30 C, enabled
-        for f in [*encode_joints(q), *(encode_end_pose(forward_kinematics(q), ID_END_POSE_FB)
-                                       if joint_move else ()), *(Frame(i, driver) for i in ID_DRIVERS)]:
+            if f.can_id == ID_MODE:  # 0x2A1: the control and move modes asked for, status normal
+                status = bytes([f.data[0], ARM_NORMAL, f.data[1], 0, 0, 0, 0, 0])
+                self._ingest(Frame(ID_ARM_STATUS, status), now)
+            elif f.can_id in fed:
+                self._ingest(Frame(fed[f.can_id], f.data), now)
+        q, driver = self.state().joints, struct.pack(">HhbBH", 240, 30, 30, ENABLED_BIT, 0)  # 24 V
+        fresh = [*encode_joints(q), *(Frame(i, driver) for i in ID_DRIVERS)]  # every kind is fresh
+        if any(f.can_id in ID_JOINT_CTRL for f in frames):  # a MOVE J: the flange where FK puts it
+            fresh += encode_end_pose(forward_kinematics(q), ID_END_POSE_FB)
+        for f in fresh:
             self._ingest(f, now)
 
     def _send_group(self, frames: list[Frame]) -> None:
@@ -835,7 +838,7 @@ class PiperArm:
         self._speed_pct, self._move_mode = frame.data[2], move_mode
 
     def _wait_period(self, period_s: float) -> None:
-        """No command sooner than period_s after the last (so that a per-step cap is a speed cap)."""
+        """No command sooner than period_s after the last (so a per-step cap is a speed cap)."""
         period_s = max(period_s, MIN_COMMAND_PERIOD_S)
         time.sleep(max(0.0, self._last_command_t + period_s - time.monotonic()))
 
@@ -859,10 +862,7 @@ class PiperArm:
                 self.clipped, self.last_clip = self.clipped + 1, "; ".join(notes)
                 level = logging.INFO if self.clipped == 1 else logging.DEBUG
                 log.log(level, "piper: clipped: %s", self.last_clip)
-            try:
-                self._send_group(frames)
-            finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know of it
-                self._last_command_t, self._target = time.monotonic(), target
+            self._command(frames, target)
         return target
 
     def move_joints(self, q, period_s: float = 0.05) -> None:
@@ -874,10 +874,13 @@ class PiperArm:
                 raise PiperError("move_joints needs MOVE J: enter_can_control(move_mode=MOVE_J)")
             self._check_ready(near_limits=False)
             frames = [encode_mode(self._speed_pct, MOVE_J), *encode_joints(q, ID_JOINT_CTRL)]
-            try:
-                self._send_group(frames)
-            finally:
-                self._last_command_t, self._target = time.monotonic(), np.asarray(q, float)
+            self._command(frames, np.asarray(q, float))
+
+    def _command(self, frames: list[Frame], target: np.ndarray) -> None:
+        try:
+            self._send_group(frames)
+        finally:  # even if Ctrl-C follows the (whole) group, the watchdog must know of it
+            self._last_command_t, self._target = time.monotonic(), target
 
     def _hold(self, reason: str) -> None:
         """Take no more targets; with fresh feedback, target the measured pose (or, in MOVE J, the
@@ -1097,15 +1100,6 @@ def check_joint_path(q0, q1, limits: SafetyLimits) -> None:
                              " below the box: jog the arm up (teach mode) and retry")
 
 
-def _cartesian_ok(tip_b, limits: SafetyLimits) -> bool:
-    """Whether a straight fingertip line can start here (near the box, tool down, wrist out)."""
-    try:
-        limit_target(tip_b, tip_b, None, limits)
-    except SafetyError:
-        return False
-    return True
-
-
 def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: float = 30.0,
              echo=print) -> None:
     """From the rest pose (or wherever a straight line cannot start: the wrist in the keep-out,
@@ -1119,7 +1113,12 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
         raise PiperError(f"the ready point {np.round(goal[:3], 3).tolist()} m is outside the box")
     q_goal, deadline = ready_joints(goal, arm.limits), time.monotonic() + timeout_s
     arm.enable()
-    if not _cartesian_ok(arm.tip(), arm.limits):
+    try:  # can a straight fingertip line start here (near the box, tool down, wrist out)?
+        limit_target(arm.tip(), arm.tip(), None, arm.limits)
+        move_j = False
+    except SafetyError:
+        move_j = True
+    if move_j:
         check_joint_path(arm.state().joints, q_goal, arm.limits)
         arm.enter_can_control(READY_JOINT_PCT, move_mode=MOVE_J)
         echo(f"ready: MOVE J to {np.round(np.degrees(q_goal), 1).tolist()} deg "
@@ -1127,7 +1126,8 @@ def go_ready(arm: PiperArm, cfg: RunConfig, speed_m_s: float = 0.05, timeout_s: 
         while True:
             arm.move_joints(q_goal)  # streamed at 20 Hz, as the SDK's demos do: feeds the watchdog
             st = arm.state()
-            if arm.dry_run or (np.abs(st.joints - q_goal).max() < 0.01 and not st.status.motion_status):
+            there = np.abs(st.joints - q_goal).max() < 0.01 and not st.status.motion_status
+            if arm.dry_run or there:
                 break
             if time.monotonic() > deadline:
                 raise PiperError(f"the arm did not reach the ready joints within {timeout_s} s")
@@ -1305,12 +1305,12 @@ def cmd_estop(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piper.py", description=__doc__.split("\n")[0],
-                                     epilog="Try --dry-run first: it needs no arm and sends nothing.")
+                                     epilog="Try --dry-run first: no arm needed, nothing sent.")
     sub = parser.add_subparsers(dest="command", required=True)
     F = float
     common = [("--interface", str, "socketcan", "python-can interface: socketcan, slcan, pcan, "
                                                 "kvaser, ... (`pip install python-can`)"),
-              ("--channel", str, "can0", "python-can channel: can0, /dev/ttyACM0, PCAN_USBBUS1, ..."),
+              ("--channel", str, "can0", "python-can channel: can0, /dev/ttyACM0, PCAN_USBBUS1..."),
               ("--timeout", F, 2.0, "s to wait for feedback"),
               ("--tool-m", F, TOOL_M, "flange -> fingertip point along the flange z axis, m")]
     arm = [("--table-z", F, 0.0, "table top in the base frame, m (0: the arm stands on it); the "
