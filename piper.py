@@ -656,8 +656,8 @@ def _ctrl_c_deferred():
 class PiperArm:
     """A PIPER behind a transport, safety on: connect() starts the reader and the watchdog;
     enable(); enter_can_control() (confirmed from 0x2A1); move_to_pose() or move_joints() each
-    step; stop() holds. A dry run sends nothing and, with no arm answering, takes every target
-    as reached from the rest pose on, so the loop can be tried without an arm."""
+    step; stop() holds. A dry run has no arm: it sends nothing and takes every target as reached
+    from the rest pose on, so the loop can be tried without an arm."""
 
     def __init__(self, transport, limits: SafetyLimits | None = None, dry_run: bool = False,
                  echo=print):
@@ -668,7 +668,7 @@ class PiperArm:
         self._state, self._state_lock = PiperState(), threading.Lock()
         self._send_lock = threading.RLock()  # one frame group at a time (main thread vs watchdog)
         self._speed_pct, self._target, self._last_command_t = 0, None, -math.inf
-        self._move_mode, self.assumed = MOVE_P, False  # mode of the last move; no arm (dry run)
+        self._move_mode = MOVE_P  # the mode of the last move: MOVE P or MOVE J
         self._stop, self._threads = threading.Event(), []
 
     def state(self) -> PiperState:
@@ -724,10 +724,14 @@ class PiperArm:
 
     def connect(self, timeout_s: float = 2.0) -> PiperState:
         """Start the reader and watchdog threads; wait for status, pose and joint feedback (a
-        dry run with no arm answering starts from the rest pose instead)."""
+        dry run starts from the rest pose instead)."""
         for target in (self._reader, self._watchdog) if not self._threads else ():
             self._threads.append(threading.Thread(target=target, daemon=True))
             self._threads[-1].start()
+        if self.dry_run:
+            self._assume([encode_mode(0), *encode_joints(np.zeros(6), ID_JOINT_CTRL)])
+            self._echo("dry run, no arm: it is assumed at rest and at every target")
+            return self.state()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             st = self.state()
@@ -736,18 +740,13 @@ class PiperArm:
             if not missing:
                 return st
             time.sleep(0.005)
-        if self.dry_run:
-            self.assumed = True
-            self._assume([encode_mode(0), *encode_joints(np.zeros(6), ID_JOINT_CTRL)])
-            self._echo("dry run, no arm answering: it is assumed at rest and at every target")
-            return self.state()
         raise PiperError(f"no {', '.join(missing)} feedback on {self.transport.name} within "
                          f"{timeout_s} s ({st.counts['frames']} frames): check the arm's power, "
                          "the CAN-H/CAN-L wiring and the bitrate (1000000); a teach-input arm or "
                          "a 0x470 ID offset: `cansend can0 470#FC00000000000000`")
 
     def _assume(self, frames: list[Frame]) -> None:
-        """Dry run with no arm: feed each frame group back as if the arm were there at once (the
+        """Dry run: feed each frame group back as if the arm were there at once (the
         target frames share their feedback's layout)."""
         now = time.monotonic()
         fed = dict(zip(ID_END_POSE + ID_JOINT_CTRL, ID_END_POSE_FB + ID_JOINTS_FB))
@@ -772,7 +771,7 @@ class PiperArm:
                     self._echo(f"dry-run  {frame}")
                 else:
                     self.transport.send(frame)
-            if self.assumed:
+            if self.dry_run:
                 self._assume(frames)
 
     def _check_ready(self, near_limits: bool = True) -> PiperState:
@@ -787,8 +786,8 @@ class PiperArm:
         for key in ("status", "ee_pose", "joints"):
             if ages[key] > self.limits.feedback_timeout_s:
                 raise SafetyError(f"{key} feedback is stale ({ages[key]:.2f} s): check the cable")
-        trouble = joint_trouble(st, self.limits, near_limits and not self.assumed)
-        if trouble and not (self.assumed and "turns" in trouble):  # assumed joints jump
+        trouble = joint_trouble(st, self.limits, near_limits and not self.dry_run)
+        if trouble and not (self.dry_run and "turns" in trouble):  # assumed joints jump
             raise SafetyError(trouble)
         if s.ctrl_mode not in (CTRL_STANDBY, CTRL_CAN):
             raise SafetyError(f"the arm is under {_name(CTRL_MODE_NAMES, s.ctrl_mode)} control, "
@@ -1022,10 +1021,7 @@ def load_policy(ckpt: str, device: str = "cpu"):
 
 class DemoPolicy:
     """--ckpt demo: a 1 cm circle in the table plane, 40 steps a turn, open, then closed."""
-    image_size, control_hz = 64, 20
-
-    def __init__(self):
-        self.k = 0
+    image_size, control_hz, k = 64, 20, 0  # k: steps taken
 
     def act(self, obs: dict, instruction: str) -> np.ndarray:
         a0, a1 = 2 * math.pi * self.k / 40, 2 * math.pi * (self.k + 1) / 40
@@ -1220,7 +1216,7 @@ def _with_arm(args, body) -> int:
     arm = PiperArm(open_bus(args), limits, dry_run=args.dry_run)
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill PID` holds too
     try:
-        arm.connect(timeout_s=0.0 if args.dry_run else args.timeout)
+        arm.connect(timeout_s=args.timeout)
         return body(arm, cfg) or 0
     except KeyboardInterrupt:
         arm.stop()
@@ -1274,7 +1270,7 @@ def cmd_run(args) -> int:
         cfg.rate_hz, cfg.max_speed_m_s, cfg.max_rot_speed = rate, args.max_speed, args.max_rot_speed
         cfg.free_rotation = args.free_rotation
         dry = " (dry run: frames are printed, not sent)" if args.dry_run else ""
-        if arm.assumed:  # no arm: start where `ready` would leave it
+        if arm.dry_run:  # no arm: start where `ready` would leave it
             go_ready(arm, cfg, speed_m_s=args.ready_speed)
         print(f"PIPER on {arm.transport.name}{dry}; {rate:g} Hz, tip <= {args.max_speed} m/s, "
               f"box {arm.limits.box_min_m}..{arm.limits.box_max_m} m.\nStop: Ctrl-C here or "

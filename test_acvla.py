@@ -1984,13 +1984,13 @@ def _piper_ready_q():
 
 
 @contextlib.contextmanager
-def _piper_sim_arm(limits=None, dry_run=False, enable=True, speed=100, rest=False, q=None, **sim_kw):
+def _piper_sim_arm(limits=None, enable=True, speed=100, rest=False, q=None, **sim_kw):
     """A test arm (at the test ready pose, or at rest) and a connected PiperArm on one memory bus
     (generous feedback timeout: a loaded CI machine stalls threads); everything closed after."""
     bus = _PiperMemoryBus()
     sim = _PiperTestArm(bus.open("sim"), q=None if rest else _piper_ready_q() if q is None else q, **sim_kw).start()
     echoed = []
-    arm = piper.PiperArm(bus.open("host"), limits or piper.SafetyLimits(feedback_timeout_s=0.5), dry_run=dry_run,
+    arm = piper.PiperArm(bus.open("host"), limits or piper.SafetyLimits(feedback_timeout_s=0.5),
                          echo=echoed.append)
     try:
         arm.connect(timeout_s=2.0)
