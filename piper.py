@@ -178,7 +178,7 @@ def encode_mode(speed_pct: float, move_mode: int = MOVE_P) -> Frame:
 
 
 def encode_end_pose(pose, ids=ID_END_POSE) -> list[Frame]:
-    """0x152-0x154: flange target (x y z m, rx ry rz rad), all three, in order; the simulated arm
+    """0x152-0x154: flange target (x y z m, rx ry rz rad), all three, in order; the test arm
     answers with ids=ID_END_POSE_FB (0x2A2-0x2A4), which has the same layout."""
     return _pair_frames(ids, pose, POSE_SCALES, POSE_LIMITS, "x y z rx ry rz")
 
