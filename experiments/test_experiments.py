@@ -251,7 +251,7 @@ def test_align_score_against_the_simulator_labels(capsys):
     r = align_score.score_alignments(als, [np.asarray(d["subtask"]) for d in demos])
     assert r["true_boundaries"] == sum(len(s) - 1 for s in subs) and r["mismatched"] == 0
     assert r["within_2"] == len(r["errors"]) == r["true_boundaries"]
-    als[0].ok = False                                 # a left-out demo misses its boundaries
+    als[0].reason = "left out"                        # a left-out demo misses its boundaries
     r = align_score.score_alignments(als, [np.asarray(d["subtask"]) for d in demos])
     assert r["within_2"] == r["true_boundaries"] - (len(subs[0]) - 1)
 

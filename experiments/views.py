@@ -35,10 +35,10 @@ class BlankedCamera(acvla.Policy):
         return super().predict_chunks(obs, instructions, noise)
 
 
-def evaluate_views(ckpt: str | Path, views: str, suites, episodes: int, device: str = "cpu",
+def evaluate_views(path: str | Path, views: str, suites, episodes: int, device: str = "cpu",
                    exec_steps: int | None = None, log=print, **extra) -> dict:
     """acvla.evaluate_policy of a checkpoint with one camera black; the view in the results."""
-    policy = BlankedCamera(acvla.load_checkpoint(ckpt), views, device=acvla.pick_device(device),
+    policy = BlankedCamera(acvla.load_checkpoint(path), views, device=acvla.pick_device(device),
                            exec_steps=exec_steps)
     return acvla.evaluate_policy(policy, suites, episodes, (0,), log, views=views, **extra)
 
