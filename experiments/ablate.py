@@ -82,10 +82,8 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
     their recipe() fingerprint, exec_steps, episodes, views and suites match."""
     ckpt = Path(cfg.out) / "checkpoint.pt"
     path = ckpt.with_name("eval.json" if views == "both" else f"eval_{views}.json")
-    res = json.loads(path.read_text()) if path.exists() else {}
-    if (res.get("format") == acvla.CKPT_FORMAT and recipe(res["train_config"]) == recipe(cfg)
-            and (res["exec_steps"], res["episodes_per_seed"], res["views"], sorted(res["suites"]))
-            == (cfg.exec_steps, episodes, views, sorted(suites))):
+    res = reusable(path, cfg, episodes, views, suites)
+    if res:
         log(f"{cfg.out}: reusing {path.name}")
         return res
     ck = acvla.load_checkpoint(ckpt) if ckpt.exists() else None
@@ -96,6 +94,15 @@ def trained_and_evaluated(cfg: TrainConfig, episodes: int, views: str = "both",
                          train_config=asdict(cfg), format=acvla.CKPT_FORMAT)
     write_atomic(path, json.dumps(res, indent=1))
     return res
+
+
+def reusable(path: Path, cfg: TrainConfig, episodes: int, views: str, suites) -> dict | None:
+    """The evaluation stored at path if it is of cfg's recipe on the same episodes, else None."""
+    res = json.loads(path.read_text()) if path.exists() else {}
+    same = (res.get("format") == acvla.CKPT_FORMAT and recipe(res["train_config"]) == recipe(cfg)
+            and (res["exec_steps"], res["episodes_per_seed"], res["views"], sorted(res["suites"]))
+            == (cfg.exec_steps, episodes, views, sorted(suites)))
+    return res if same else None
 
 
 def trained_and_evaluated_args(args: tuple) -> dict:
@@ -251,10 +258,16 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         write_atomic(results / f"{name}.svg", picture_ablation(summary))
 
     work = [(seed, row) for seed in seeds for row in rows]
-    log(f"== ablation: {len(work)} (row, seed) runs, {jobs} at a time")
+    # a model whose results file is already in RESULTS/models is not trained again, even where
+    # its run folder is gone (another machine): the file holds the recipe it was trained with
+    stored = {(s, r): reusable(results / "models" / f"{r}_seed{s}.json", row_config(r, s),
+                               episodes, "both", sim_tasks.SUITES) for s, r in work}
+    todo = [w for w in work if stored[w] is None]
+    log(f"== ablation: {len(work)} (row, seed) runs, {len(work) - len(todo)} in {results} "
+        f"already, {jobs} at a time")
     calls = [(row_config(row, seed), episodes, "both", sim_tasks.SUITES,
               functools.partial(print, f"[{row} seed {seed}]") if jobs > 1 else log)
-             for seed, row in work]
+             for seed, row in todo]
     pool = None
     if jobs > 1:
         # rows side by side in processes of cores / jobs threads each: on a small CPU that gets
@@ -269,7 +282,9 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         runs = (trained_and_evaluated(*c) for c in calls)
     per_row: dict[str, list[dict]] = {}
     try:
-        for i, ((seed, row), res) in enumerate(zip(work, runs)):
+        runs = iter(runs)
+        for i, (seed, row) in enumerate(work):
+            res = stored[seed, row] or next(runs)
             log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
                 f"{time.time() - t0:.0f}s so far]")
             write_atomic(results / "models" / f"{row}_seed{seed}.json", json.dumps(res, indent=1))

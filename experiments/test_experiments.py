@@ -10,7 +10,7 @@ import subprocess
 import sys
 import time
 import xml.etree.ElementTree as ET
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +114,28 @@ def test_ablate_results_name_only_the_seeds_finished(tmp_path, monkeypatch):
     assert "| raw | 50 | 50 | 50 | 50 | still held 4 |" in md     # per pair, val and test suites
 
 
+def test_ablate_does_not_train_a_model_its_results_folder_holds(tmp_path, monkeypatch):
+    """A model finished on another machine (no run folder here) is read from RESULTS/models."""
+    base = acvla.TrainConfig()
+    suites = {s: {"success": 0.5, "per_task": {f"{s}/0": 0.5}, "failures": {}}
+              for s in sim_tasks.SUITES}
+    cfg = replace(base, **ablate.ABLATION_ROWS["raw"], seed=0, out="elsewhere")
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "raw_seed0.json").write_text(json.dumps(
+        {"format": acvla.CKPT_FORMAT, "train_config": asdict(cfg), "exec_steps": cfg.exec_steps,
+         "episodes_per_seed": 10, "views": "both", "suites": suites}))
+    trained = []
+
+    def trained_and_evaluated(cfg, *args, **kw):
+        trained.append(Path(cfg.out).parent.name)
+        return {"episodes_per_seed": 10, "suites": suites}
+    monkeypatch.setattr(ablate, "trained_and_evaluated", trained_and_evaluated)
+    ablate.ablate(base, rows=("raw", "raw+sub"), seeds=(0,), view_rows=(), probe_episodes=0,
+                  root=tmp_path / "runs", results=tmp_path, log=print)
+    assert trained == ["raw+sub"]
+    assert json.loads((tmp_path / "ablation.json").read_text())["row_seeds"]["raw"] == [0]
+
+
 def test_ablation_claims_read_the_numbers():
     def row(ind, ood, ci):
         return {"in_d": {"mean": ind, "ci95": (ind - .05, ind + .05)}, "ood": {"mean": ood, "ci95": ci}}
@@ -163,7 +185,8 @@ def test_ablate_tiny_rows_are_reused_and_probe_sees_the_mask(_train_demos, tmp_p
     capfd.readouterr()
     again = ablate.ablate(base, log=logs.append, jobs=2, **{**kw, "probe_episodes": 0})
     workers = capfd.readouterr().out
-    assert workers.count("reusing eval.json") == 2 and "training" not in workers
+    assert "training" not in workers and any("2 in" in str(line) and "already" in str(line)
+                                              for line in logs)    # read from RESULTS/models
     assert not any(str(l).startswith("training") for l in logs)
     assert json.loads(json.dumps(again["rows"])) == json.loads(json.dumps(summary["rows"]))
     logs.clear()                         # another re-planning interval: re-evaluated, not retrained
