@@ -5,17 +5,15 @@ LIBERO and LIBERO-OOD in miniature, small enough for a laptop CPU: a floating pa
 (plate, bowl, tray, basket, mat) and a wooden shelf.
 
 Suites mirror the paper's Table 1 (section 4.1): spatial, goal, object, long (in distribution),
-spatial_val / goal_val (for every choice) and spatial_ood / goal_ood (the test): recombinations
-of trained sub-tasks that training never pairs. One fixed scene per suite, up to a few cm of
-per-episode jitter, as in LIBERO; README ("The benchmark") has the splits.
+spatial_val / goal_val (every choice) and spatial_ood / goal_ood (the test), pairs of trained
+sub-tasks that training never pairs; one scene per suite, as in LIBERO (README, "The benchmark").
 
     python sim_tasks.py list                          # tasks by suite (--json for machines)
     python sim_tasks.py render --task goal/0 --out scene.png     # both camera views, side by side
     python sim_tasks.py demos --out data/demos --episodes 30     # scripted expert demos
     python sim_tasks.py bench                          # env steps/s, expert success, demo cost
 
-The evaluation harness at the end (rollout, evaluate, paraphrase) runs any BatchPolicy (reset,
-act_batch, needs_images; acvla.Policy is one), its envs in parallel threads.
+The evaluation harness at the end (rollout, evaluate, paraphrase) runs any BatchPolicy in threads.
 
 Conventions (used everywhere in this project):
     positions in metres in the world frame (table top at z = 0, +y away from the front camera),
