@@ -287,7 +287,9 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
             res = stored[seed, row] or next(runs)
             log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
                 f"{time.time() - t0:.0f}s so far]")
-            write_atomic(results / "models" / f"{row}_seed{seed}.json", json.dumps(res, indent=1))
+            if not stored[seed, row]:
+                write_atomic(results / "models" / f"{row}_seed{seed}.json",
+                             json.dumps(res, indent=1))
             per_row.setdefault(row, []).append(res)
             summary["row_seeds"].setdefault(row, []).append(seed)   # finished, not asked for
             summary["seeds"] = sorted({s for s, _ in work[:i + 1]})
