@@ -8,8 +8,8 @@ Every row trains from the same demos for the same steps with the same seeds and 
 the same episodes; only the recipe differs. Rows of one seed start from the same initial weights
 and, where their recipes draw the same samples (the mask pair), the same batches and noise, so
 their differences are paired. Finished models are found on disk and reused, so a run that stops
-picks up where it was, and --rows / --seeds add work to a table. Each model's results are
-written beside the table as soon as it is evaluated.
+picks up where it was, and --rows / --seeds add work to a table, which holds every finished
+seed of its rows. Each model's results are written beside the table as soon as it is evaluated.
 """
 from __future__ import annotations
 
@@ -259,9 +259,13 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
 
     work = [(seed, row) for seed in seeds for row in rows]
     # a model whose results file is already in RESULTS/models is not trained again, even where
-    # its run folder is gone (another machine): the file holds the recipe it was trained with
+    # its run folder is gone (another machine): the file holds the recipe it was trained with.
+    # The summary holds every such model of these rows, of any seed, not only those of --seeds
+    on_disk = {(int(p.stem.rsplit("_seed", 1)[1]), r) for r in rows
+               for p in (results / "models").glob(f"{r}_seed*.json")}
     stored = {(s, r): reusable(results / "models" / f"{r}_seed{s}.json", row_config(r, s),
-                               episodes, "both", sim_tasks.SUITES) for s, r in work}
+                               episodes, "both", sim_tasks.SUITES)
+              for s, r in sorted(on_disk | set(work))}
     todo = [w for w in work if stored[w] is None]
     log(f"== ablation: {len(work)} (row, seed) runs, {len(work) - len(todo)} in {results} "
         f"already, {jobs} at a time")
@@ -280,20 +284,23 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
         runs = pool.map(trained_and_evaluated_args, calls)
     else:
         runs = (trained_and_evaluated(*c) for c in calls)
-    per_row: dict[str, list[dict]] = {}
+    per_row: dict[str, dict[int, dict]] = {}             # row -> seed -> evaluate() results
+    done = [w for w in stored if stored[w]] + todo      # what is on disk first, then training
     try:
         runs = iter(runs)
-        for i, (seed, row) in enumerate(work):
+        for i, (seed, row) in enumerate(done):
             res = stored[seed, row] or next(runs)
-            log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(work)}, "
+            log(f"== ablation {row}, seed {seed} done [{i + 1}/{len(done)}, "
                 f"{time.time() - t0:.0f}s so far]")
             if not stored[seed, row]:
                 write_atomic(results / "models" / f"{row}_seed{seed}.json",
                              json.dumps(res, indent=1))
-            per_row.setdefault(row, []).append(res)
-            summary["row_seeds"].setdefault(row, []).append(seed)   # finished, not asked for
-            summary["seeds"] = sorted({s for s, _ in work[:i + 1]})
-            summary["rows"] = {r: summarise_row(v) for r, v in per_row.items()}
+            per_row.setdefault(row, {})[seed] = res
+            rows_done = [r for r in ABLATION_ROWS if r in per_row]      # in the paper's order
+            summary["row_seeds"] = {r: sorted(per_row[r]) for r in rows_done}
+            summary["seeds"] = sorted({s for r in rows_done for s in per_row[r]})
+            summary["rows"] = {r: summarise_row([per_row[r][s] for s in summary["row_seeds"][r]])
+                               for r in rows_done}
             summary["paired"] = {f"{b} - {a}": paired_difference(
                 summary["rows"][a], summary["rows"][b], summary["row_seeds"][a],
                 summary["row_seeds"][b]) for a, b in PAIRED if {a, b} <= per_row.keys()}
@@ -305,7 +312,7 @@ def ablate(base: TrainConfig, rows=tuple(ABLATION_ROWS), seeds=(0,), episodes: i
                 worker.terminate()
             pool.shutdown(cancel_futures=True)
     for row in [r for r in view_rows if r in rows]:
-        by_view = {"both": per_row[row]}
+        by_view = {"both": [per_row[row][s] for s in seeds]}
         for view in ("no_third", "no_wrist"):
             by_view[view] = [trained_and_evaluated(row_config(row, s), episodes, view,
                                                    sim_tasks.TRAIN_SUITES, log=log) for s in seeds]
@@ -347,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=__doc__.split("\n\n")[0])
     q.add_argument("--tiny", action="store_true", help="tiny rows, a smoke run of the whole table")
     q.add_argument("--rows", default=",".join(ABLATION_ROWS), help="comma list of rows")
-    q.add_argument("--seeds", default="0", help="comma list of training seeds")
+    q.add_argument("--seeds", default="0", help="comma list of training seeds to run")
     q.add_argument("--eval-episodes", "--episodes", type=int, default=None,
                    help="episodes per task and seed (default 10, tiny 2)")
     q.add_argument("--steps", type=int, default=None, help="training steps of every row")

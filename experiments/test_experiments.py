@@ -115,25 +115,29 @@ def test_ablate_results_name_only_the_seeds_finished(tmp_path, monkeypatch):
 
 
 def test_ablate_does_not_train_a_model_its_results_folder_holds(tmp_path, monkeypatch):
-    """A model finished on another machine (no run folder here) is read from RESULTS/models."""
+    """A model finished on another machine (no run folder here) is read from RESULTS/models,
+    and so is one of a seed not asked for; one evaluated on other episodes is left out."""
     base = acvla.TrainConfig()
     suites = {s: {"success": 0.5, "per_task": {f"{s}/0": 0.5}, "failures": {}}
               for s in sim_tasks.SUITES}
-    cfg = replace(base, **ablate.ABLATION_ROWS["raw"], seed=0, out="elsewhere")
     (tmp_path / "models").mkdir()
-    (tmp_path / "models" / "raw_seed0.json").write_text(json.dumps(
-        {"format": acvla.CKPT_FORMAT, "train_config": asdict(cfg), "exec_steps": cfg.exec_steps,
-         "episodes_per_seed": 10, "views": "both", "suites": suites}))
+    for seed, episodes in ((0, 10), (3, 10), (4, 20)):
+        cfg = replace(base, **ablate.ABLATION_ROWS["raw"], seed=seed, out="elsewhere")
+        (tmp_path / "models" / f"raw_seed{seed}.json").write_text(json.dumps(
+            {"format": acvla.CKPT_FORMAT, "train_config": asdict(cfg), "exec_steps": cfg.exec_steps,
+             "episodes_per_seed": episodes, "views": "both", "suites": suites}))
     trained = []
 
     def trained_and_evaluated(cfg, *args, **kw):
         trained.append(Path(cfg.out).parent.name)
         return {"episodes_per_seed": 10, "suites": suites}
     monkeypatch.setattr(ablate, "trained_and_evaluated", trained_and_evaluated)
-    ablate.ablate(base, rows=("raw", "raw+sub"), seeds=(0,), view_rows=(), probe_episodes=0,
+    ablate.ablate(base, rows=("raw+sub", "raw"), seeds=(0,), view_rows=(), probe_episodes=0,
                   root=tmp_path / "runs", results=tmp_path, log=print)
     assert trained == ["raw+sub"]
-    assert json.loads((tmp_path / "ablation.json").read_text())["row_seeds"]["raw"] == [0]
+    summary = json.loads((tmp_path / "ablation.json").read_text())
+    assert summary["row_seeds"] == {"raw": [0, 3], "raw+sub": [0]}     # rows in the paper's order
+    assert summary["seeds"] == [0, 3] and list(summary["rows"]) == ["raw", "raw+sub"]
 
 
 def test_ablation_claims_read_the_numbers():
