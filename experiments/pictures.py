@@ -76,9 +76,8 @@ def picture_ablation(summary: dict) -> str:
     def sy(p):                                 # a success rate in [0, 1] -> y
         return 240 - 190 * p
 
-    seeds = ", ".join(map(str, summary["seeds"]))
-    body = [svg_text(x0, 16, f"Table 2: success % (seeds {seeds}, {summary['episodes']} episodes "
-                     f"per task and seed)", font_weight="bold")]
+    body = [svg_text(x0, 16, f"Table 2: success % ({summary['episodes']} episodes per task and "
+                     f"seed; each row's seeds under its name)", font_weight="bold")]
     body += [svg_rect(x0 + i * 90, 24, 10, 10, c) for i, (_, _, c) in enumerate(groups)]
     body += [svg_text(x0 + i * 90 + 14, 33, n) for i, (_, n, _) in enumerate(groups)]
     for p in (0, 0.25, 0.5, 0.75, 1):
@@ -90,9 +89,11 @@ def picture_ablation(summary: dict) -> str:
             m, (lo, hi), x = s[key]["mean"], s[key]["ci95"], xr + j * bw + bw / 2 - 1
             whisker = f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="#000"/>'
             body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour), whisker]
-        body.append(svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"))
-    body.append(svg_text(x0, 274, "whiskers: 95% intervals (Wilson, or Student t over seeds)"))
-    return svg_document(max(width, x0 + 90 * len(groups) + 30), 282, body)   # room for the legend
+        seeds = ",".join(map(str, summary["row_seeds"][row]))
+        body += [svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"),
+                 svg_text(xr + len(groups) * bw / 2, 269, f"seeds {seeds}", text_anchor="middle")]
+    body.append(svg_text(x0, 287, "whiskers: 95% intervals (Wilson, or Student t over seeds)"))
+    return svg_document(max(width, x0 + 90 * len(groups) + 30), 295, body)   # room for the legend
 
 
 def record_rollout(policy: acvla.Policy, task_id: str, seed: int, after: int = 8) -> tuple[dict, str]:
