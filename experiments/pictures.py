@@ -89,9 +89,11 @@ def picture_ablation(summary: dict) -> str:
             m, (lo, hi), x = s[key]["mean"], s[key]["ci95"], xr + j * bw + bw / 2 - 1
             whisker = f'<line x1="{x}" x2="{x}" y1="{sy(lo):.1f}" y2="{sy(hi):.1f}" stroke="#000"/>'
             body += [svg_rect(xr + j * bw, sy(m), bw - 2, sy(0) - sy(m), colour), whisker]
-        seeds = ",".join(map(str, summary["row_seeds"][row]))
-        body += [svg_text(xr + len(groups) * bw / 2, 256, row, text_anchor="middle"),
-                 svg_text(xr + len(groups) * bw / 2, 269, f"seeds {seeds}", text_anchor="middle")]
+        # older summaries (before rows could differ in seeds) hold only "seeds"
+        seeds = ",".join(map(str, summary.get("row_seeds", {}).get(row, summary["seeds"])))
+        xc = xr + len(groups) * bw / 2
+        body += [svg_text(xc, 256, row, text_anchor="middle"),
+                 svg_text(xc, 269, f"seeds {seeds}", text_anchor="middle")]
     body.append(svg_text(x0, 287, "whiskers: 95% intervals (Wilson, or Student t over seeds)"))
     return svg_document(max(width, x0 + 90 * len(groups) + 30), 295, body)   # room for the legend
 
